@@ -1,0 +1,7 @@
+"""world_model — the models the planner searches in, each an ``planner.Evaluator``.
+
+A PlaNet-style RSSM (GRU deterministic state + Gaussian stochastic state, encoder, decoder,
+reward head) trained on stored trajectories, whose latent evaluator imagines N candidate futures
+in one batch; MuJoCo itself as a ground-truth evaluator; and analytic toy worlds (LQR, point mass)
+with known optima for tests. Imports ``planner`` (the protocol it implements), never ``data``.
+"""
