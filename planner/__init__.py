@@ -8,6 +8,7 @@ controller. Candidates are batch first: ``[N, *shape]`` (``[N, H, A]`` action se
 torch and numpy — never ``world_model`` or ``data``.
 """
 
+from planner.mpc import MPC, Plan
 from planner.optimizers import OPTIMIZERS, Optimizer, make_optimizer
 from planner.protocols import Evaluator, Rollout, RolloutEvaluator, batch_dims
 from planner.search import SearchResult, optimize
@@ -15,7 +16,9 @@ from planner.search import SearchResult, optimize
 __all__ = [
     "OPTIMIZERS",
     "Evaluator",
+    "MPC",
     "Optimizer",
+    "Plan",
     "Rollout",
     "RolloutEvaluator",
     "SearchResult",

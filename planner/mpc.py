@@ -1,0 +1,171 @@
+"""Receding-horizon control: plan a sequence of H actions, execute the first, plan again.
+
+``MPC`` holds one optimizer per environment (all alike, seeded apart) over action sequences of
+shape ``(H, A)`` and plans all environments in one batch: every iteration it asks each optimizer,
+stacks the candidates into ``[E, N, H, A]`` (``[N, H, A]`` when there is one environment, so a
+single-state evaluator works unchanged), calls the evaluator once and hands row ``e`` of the
+``[E, N]`` returns to optimizer ``e``. Row ``e`` of the candidates belongs to environment ``e``;
+the evaluator must roll it out from environment ``e``'s state (the alignment PlaNet's batched
+planner got wrong).
+
+Between decisions each optimizer is warm-started by shifting its plan one step (``warm_start``)
+or re-initialized (as PlaNet does). Re-initializing keeps the optimizer's random stream running,
+so successive decisions do not replay the same samples; ``reset()`` between episodes rewinds
+everything to the seeds, so an episode replays exactly.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from planner.optimizers.base import Optimizer
+
+#: ``callback(iteration, candidates, returns, state)`` once per iteration: candidates ``[N, H, A]``,
+#: returns ``[N]`` and the optimizer's state dict with one environment; ``[E, N, H, A]``, ``[E, N]``
+#: and each state entry stacked to ``[E, ...]`` with several.
+Callback = Callable[[int, Tensor, Tensor, dict[str, Tensor]], None]
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What the last decision planned (leading ``E`` only with several environments)."""
+
+    solution: Tensor
+    """``[E?, H, A]`` each optimizer's solution after the last iteration; ``action`` is its first step plus noise."""
+    action: Tensor
+    """``[E?, A]`` the action returned, exploration noise included."""
+    best_return: Tensor
+    """``[E?]`` the best return told during this decision's search."""
+    evaluations: int
+    """Candidates evaluated per environment during this decision."""
+    iterations: int
+    """Iterations run."""
+    time_ms: float
+    """Wall time of the decision in milliseconds."""
+
+
+class MPC:
+    """Model-predictive control over ``envs`` environments with optimizers of shape ``(H, A)``.
+
+    Args:
+        make_optimizer: builds environment ``e``'s optimizer as ``make_optimizer(e)`` (give each a
+            different seed); or one ``Optimizer`` when ``envs == 1``.
+        envs: environments planned together (E).
+        iterations: iterations per decision; None uses the optimizer's own default.
+        warm_start: shift each plan by one step after acting (else re-initialize every decision).
+        noise_std: standard deviation of Gaussian exploration noise added to the executed action,
+            which is then clipped to the bounds again.
+        seed: seeds the exploration noise.
+    """
+
+    def __init__(
+        self,
+        make_optimizer: Callable[[int], Optimizer] | Optimizer,
+        envs: int = 1,
+        iterations: int | None = None,
+        warm_start: bool = True,
+        noise_std: float = 0.0,
+        seed: int = 0,
+    ) -> None:
+        if envs < 1:
+            raise ValueError(f"envs must be >= 1, got {envs}")
+        if isinstance(make_optimizer, Optimizer):
+            if envs != 1:
+                raise ValueError(f"one Optimizer instance plans one environment; pass a factory for envs={envs}")
+            self.optimizers = [make_optimizer]
+        else:
+            self.optimizers = [make_optimizer(e) for e in range(envs)]
+        first = self.optimizers[0]
+        if len(first.shape) != 2:
+            raise ValueError(f"MPC plans action sequences of shape (H, A); the optimizer has shape {list(first.shape)}")
+        for e, opt in enumerate(self.optimizers):
+            same = opt.shape == first.shape and torch.equal(opt.low, first.low) and torch.equal(opt.high, first.high)
+            if type(opt) is not type(first) or not same:
+                raise ValueError(f"environment {e}'s optimizer differs from environment 0's in type, shape or bounds")
+        if iterations is not None and iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {iterations}")
+        if not noise_std >= 0:
+            raise ValueError(f"noise_std must be >= 0, got {noise_std}")
+        self.envs = envs
+        self.iterations = iterations
+        self.warm_start = warm_start
+        self.noise_std = float(noise_std)
+        self.seed = int(seed)
+        self.generator = torch.Generator(device=first.device)
+        self.reset()
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(H, A)``."""
+        h, a = self.optimizers[0].shape
+        return h, a
+
+    def reset(self) -> None:
+        """Start an episode: every optimizer and the noise back to their seeds."""
+        for opt in self.optimizers:
+            opt.reset()
+        self.generator.manual_seed(self.seed)
+        self.last_plan: Plan | None = None
+
+    def act(self, evaluator: object, callback: Callback | None = None) -> Tensor:
+        """Plan every environment and return the first actions, ``[A]`` (one env) or ``[E, A]``.
+
+        ``evaluator`` is an ``Evaluator`` (or a callable) taking ``[N, H, A]`` -> ``[N]`` when
+        ``envs == 1`` and ``[E, N, H, A]`` -> ``[E, N]`` otherwise; it is bound to the current states.
+        """
+        start = time.perf_counter()
+        fn = evaluator.evaluate if hasattr(evaluator, "evaluate") else evaluator
+        iterations = self.optimizers[0].iterations if self.iterations is None else self.iterations
+        before = self.optimizers[0].evaluations
+        for i in range(iterations):
+            asked = [opt.ask() for opt in self.optimizers]
+            sizes = {c.shape[0] for c in asked}
+            if len(sizes) != 1:
+                raise RuntimeError(f"the environments' optimizers asked different populations {sorted(sizes)}")
+            candidates = asked[0] if self.envs == 1 else torch.stack(asked)
+            with torch.no_grad():
+                returns = torch.as_tensor(fn(candidates))
+            if tuple(returns.shape) != tuple(candidates.shape[:-2]):
+                raise ValueError(f"evaluator returned {list(returns.shape)} for candidates {list(candidates.shape)}, "
+                                 f"expected {list(candidates.shape[:-2])}")
+            rows = [returns] if self.envs == 1 else returns.unbind(0)
+            for opt, c, r in zip(self.optimizers, asked, rows, strict=True):
+                opt.tell(c, r)
+            if callback is not None:
+                callback(i, candidates, returns, self._states())
+        solution = torch.stack([opt.solution() for opt in self.optimizers])  # [E, H, A]
+        action = solution[:, 0]
+        if self.noise_std > 0:
+            noise = torch.randn(action.shape, generator=self.generator, device=action.device) * self.noise_std
+            opt = self.optimizers[0]
+            action = torch.maximum(torch.minimum(action + noise, opt.high[0]), opt.low[0])
+        best = torch.tensor([opt.best_return for opt in self.optimizers])
+        evaluations = self.optimizers[0].evaluations - before
+        for opt in self.optimizers:
+            if self.warm_start:
+                opt.shift(1)
+            else:
+                stream = opt.generator.get_state()
+                opt.reset()
+                opt.generator.set_state(stream)
+        squeeze = (lambda x: x[0]) if self.envs == 1 else (lambda x: x)
+        self.last_plan = Plan(
+            solution=squeeze(solution),
+            action=squeeze(action).clone(),
+            best_return=squeeze(best),
+            evaluations=evaluations,
+            iterations=iterations,
+            time_ms=(time.perf_counter() - start) * 1000,
+        )
+        return squeeze(action)
+
+    def _states(self) -> dict[str, Tensor]:
+        if self.envs == 1:
+            return self.optimizers[0].state
+        states = [opt.state for opt in self.optimizers]
+        return {k: torch.stack([s[k] for s in states]) for k in states[0]}

@@ -1,0 +1,130 @@
+"""data.sampler: shapes, chunk contents, seeding, coverage and weighting, new episodes, restriction, pixels."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from data.sampler import SequenceSampler
+from data.store import DatasetMeta, EpisodeStore
+
+META = DatasetMeta("cartpole-swingup", 8, "proprio", (2,), (1,), (-1.0,), (1.0,))
+PIXEL_META = DatasetMeta("cartpole-swingup", 8, "pixels", (4, 4, 3), (1,), (-1.0,), (1.0,))
+
+
+def tagged(index: int, steps: int, meta: DatasetMeta = META) -> dict[str, np.ndarray]:
+    """An episode whose every row says which episode and row it is: obs = (index, row), reward = row."""
+    rows = np.arange(steps + 1, dtype=np.float32)
+    action = (rows / 1000)[:, None].astype(np.float32)
+    reward = rows.copy()
+    if meta.obs_kind == "pixels":
+        obs = np.zeros((steps + 1, *meta.obs_shape), np.uint8)
+        obs[..., 0], obs[..., 1] = index, rows[:, None, None]
+    else:
+        obs = np.stack([np.full_like(rows, index), rows], axis=1)
+    return {meta.obs_key: obs, "action": action, "reward": reward}
+
+
+def make_store(root: Path, lengths: list[int], meta: DatasetMeta = META) -> EpisodeStore:
+    store = EpisodeStore.create_or_open(root, meta)
+    for i, steps in enumerate(lengths):
+        store.append(tagged(i, steps, meta))
+    return store
+
+
+def test_shapes_and_chunks_are_consecutive_rows_of_one_episode(tmp_path: Path) -> None:
+    store = make_store(tmp_path, [10, 20])
+    batch = SequenceSampler(store, batch=16, length=5, seed=0).sample()
+    assert set(batch) == {"obs", "action", "reward"}
+    assert batch["obs"].shape == (16, 5, 2) and batch["obs"].dtype == torch.float32
+    assert batch["action"].shape == (16, 5, 1) and batch["action"].dtype == torch.float32
+    assert batch["reward"].shape == (16, 5) and batch["reward"].dtype == torch.float32
+    obs = batch["obs"].numpy()
+    assert (obs[:, :, 0] == obs[:, :1, 0]).all()  # one episode per chunk
+    assert (np.diff(obs[:, :, 1], axis=1) == 1).all()  # consecutive rows
+    np.testing.assert_array_equal(batch["reward"].numpy(), obs[:, :, 1])  # reward row t with obs row t
+    np.testing.assert_allclose(batch["action"].numpy()[..., 0], obs[:, :, 1] / 1000, rtol=1e-6)
+    last_row = obs[:, -1, 1]
+    limit = np.where(obs[:, 0, 0] == 0, 10, 20)
+    assert (last_row <= limit).all()  # chunks never run past an episode's end
+
+
+def test_same_seed_same_batches(tmp_path: Path) -> None:
+    store = make_store(tmp_path, [10, 20, 30])
+    a, b, c = (SequenceSampler(store, 8, 4, seed=s) for s in (1, 1, 2))
+    for _ in range(3):
+        x, y, z = a.sample(), b.sample(), c.sample()
+        for k in x:
+            assert torch.equal(x[k], y[k])
+    assert not torch.equal(x["obs"], z["obs"])
+
+
+def test_covers_all_episodes_weighted_by_valid_starts_and_skips_short_ones(tmp_path: Path) -> None:
+    store = make_store(tmp_path, [10, 2, 20, 4])  # with length 5, episode 1 (3 rows) is too short; ep 3 has 1 start
+    sampler = SequenceSampler(store, batch=100, length=5, seed=0)
+    drawn = np.concatenate([sampler.sample()["obs"][:, 0, 0].numpy() for _ in range(60)]).astype(int)
+    counts = np.bincount(drawn, minlength=4)
+    assert counts[1] == 0 and (counts[[0, 2, 3]] > 0).all()
+    starts = np.array([7, 0, 17, 1])  # T + 2 - L valid starts
+    np.testing.assert_allclose(counts / counts.sum(), starts / starts.sum(), atol=0.02)
+    # every start position of every eligible episode gets drawn
+    firsts = {(int(o[0, 0]), int(o[0, 1])) for _ in range(30) for o in sampler.sample()["obs"].numpy()}
+    assert firsts == {(e, s) for e, n in [(0, 7), (2, 17), (3, 1)] for s in range(n)}
+
+
+def test_sees_episodes_appended_after_construction(tmp_path: Path) -> None:
+    store = make_store(tmp_path, [6])
+    sampler = SequenceSampler(store, batch=32, length=4, seed=0)
+    assert set(sampler.sample()["obs"][:, 0, 0].tolist()) == {0.0}
+    writer = EpisodeStore.open(tmp_path)  # another handle, as another process would have
+    writer.append(tagged(1, 50))
+    assert 1.0 in set(sampler.sample()["obs"][:, 0, 0].tolist())
+
+
+def test_restriction_to_episode_indices(tmp_path: Path) -> None:
+    store = make_store(tmp_path, [8, 8, 8, 8])
+    sampler = SequenceSampler(store, batch=64, length=3, seed=0, episodes=[1, 3])
+    store.append(tagged(4, 8))  # not in the selection, never drawn
+    seen = {int(v) for _ in range(5) for v in sampler.sample()["obs"][:, 0, 0]}
+    assert seen == {1, 3}
+    with pytest.raises(ValueError, match=r"episodes \[7\] are not in"):
+        SequenceSampler(store, batch=4, length=3, episodes=[1, 7])
+
+
+def test_errors(tmp_path: Path) -> None:
+    store = make_store(tmp_path, [3, 4])
+    with pytest.raises(ValueError, match="no episode .* has the 10 rows"):
+        SequenceSampler(store, batch=4, length=10)
+    with pytest.raises(ValueError, match="batch"):
+        SequenceSampler(store, batch=0, length=2)
+    with pytest.raises(ValueError, match="length"):
+        SequenceSampler(store, batch=2, length=0)
+
+
+def test_pixels_stay_uint8_with_a_bounded_cache(tmp_path: Path) -> None:
+    store = make_store(tmp_path, [6, 7, 8, 9, 10], PIXEL_META)
+    sampler = SequenceSampler(store, batch=12, length=4, seed=0, cache_episodes=2)
+    it = iter(sampler)
+    for _ in range(4):
+        batch = next(it)
+        assert batch["pixels"].shape == (12, 4, 4, 4, 3) and batch["pixels"].dtype == torch.uint8
+        assert len(sampler._cache) <= 2
+        px = batch["pixels"].numpy().astype(int)
+        assert (np.diff(px[:, :, 0, 0, 1], axis=1) == 1).all()  # consecutive frames
+        np.testing.assert_array_equal(batch["reward"].numpy(), px[:, :, 0, 0, 1])
+
+
+def test_on_real_recorded_episodes(tmp_path: Path) -> None:
+    from data.collect import random_policy, run_episode
+    from data.envs import make_env
+
+    env = make_env("cartpole-swingup", episode_steps=80)
+    store = EpisodeStore.create_or_open(tmp_path, DatasetMeta.from_env(env))
+    for s in range(2):
+        store.append(run_episode(env, random_policy(env, s), seed=s))
+    batch = SequenceSampler(store, batch=3, length=11, seed=0).sample()  # 10 decisions + reset row
+    assert batch["obs"].shape == (3, 11, 5) and batch["action"].shape == (3, 11, 1)
+    assert (batch["action"][:, 0] == 0).all() and (batch["reward"][:, 0] == 0).all()  # whole episodes: reset rows

@@ -1,0 +1,92 @@
+"""Planning agents: an MPC controller bound, decision by decision, to a model of the world.
+
+An agent is a policy ``agent(obs) -> action`` (numpy in, numpy out) that can be reset between
+episodes; internally it keeps what its evaluator needs (the latent belief, or nothing but the
+real physics) and plans with ``planner.MPC`` every call. The environment is duck-typed — only
+``physics`` (for the simulator agent) is used — so this module never imports ``data``.
+
+* ``LatentAgent``: filters the belief with each real observation and the action that led to it,
+  then plans through the RSSM (``LatentEvaluator``).
+* ``SimulatorAgent``: captures the environment's true physics state and plans through MuJoCo
+  itself (``SimulatorEvaluator``) — PlaNet's "CEM + true simulator" row.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from planner.mpc import MPC, Callback
+from world_model.evaluators import LatentEvaluator
+from world_model.rssm import RSSM, LatentState
+from world_model.simulator import SimulatorEvaluator
+
+
+class LatentAgent:
+    """Plans through a trained RSSM from the belief filtered out of the real observations.
+
+    Args:
+        model: the trained RSSM (in eval mode; its device is where planning runs).
+        mpc: the controller, one environment, optimizers of shape ``(H, A)``.
+        particles: imagined rollouts per candidate (m), averaged into the return.
+        seed: seeds the imagination noise.
+    """
+
+    def __init__(self, model: RSSM, mpc: MPC, particles: int = 1, seed: int = 0) -> None:
+        self.model, self.mpc, self.particles, self.seed = model, mpc, particles, seed
+        self.horizon = mpc.shape[0]
+        self.reset()
+
+    def reset(self) -> None:
+        """Start an episode: the belief is rebuilt from the next (reset) observation."""
+        self.mpc.reset()
+        self.belief: LatentState | None = None
+        self._last_action = torch.zeros(1, self.model.action_dim, device=self.model.device)
+        self.evaluator: LatentEvaluator | None = None
+        self._decision = 0
+
+    @torch.no_grad()
+    def __call__(self, obs: np.ndarray, callback: Callback | None = None) -> np.ndarray:
+        """Filter ``obs`` into the belief (with the action that led to it), plan, return the action ``[A]``."""
+        device = self.model.device
+        o = torch.as_tensor(np.asarray(obs), device=device).unsqueeze(0)
+        prev = self.model.initial_state(1, device) if self.belief is None else self.belief
+        self.belief = self.model.filter_step(prev, self._last_action, o)
+        self.evaluator = LatentEvaluator(
+            self.model, self.belief, self.horizon, particles=self.particles, seed=self.seed * 1_000_003 + self._decision
+        )
+        action = self.mpc.act(self.evaluator, callback=callback)
+        self._last_action = action.to(device).reshape(1, -1)
+        self._decision += 1
+        return action.detach().cpu().numpy().astype(np.float32)
+
+
+class SimulatorAgent:
+    """Plans through MuJoCo itself from the environment's true current state.
+
+    Args:
+        env: anything with ``physics`` (the live dm-control physics) and ``dm_env`` (its
+            ``control.Environment``), e.g. ``data.envs.Env``.
+        mpc: the controller, one environment, optimizers of shape ``(H, A)``.
+        action_repeat: control steps each decision's action is held for.
+        nthread: rollout threads.
+    """
+
+    def __init__(self, env: Any, mpc: MPC, action_repeat: int, nthread: int = 2) -> None:
+        self.env, self.mpc = env, mpc
+        self.evaluator = SimulatorEvaluator.from_env(env.dm_env, mpc.shape[0], action_repeat, nthread=nthread)
+        self.reset()
+
+    def reset(self) -> None:
+        self.mpc.reset()
+
+    def __call__(self, obs: np.ndarray, callback: Callback | None = None) -> np.ndarray:
+        """Capture the true state, plan, return the action ``[A]`` (``obs`` is not needed)."""
+        self.evaluator.capture(self.env.physics)
+        return self.mpc.act(self.evaluator, callback=callback).cpu().numpy().astype(np.float32)
+
+    def close(self) -> None:
+        self.evaluator.close()
+

@@ -1,0 +1,106 @@
+"""The RSSM as the planner's evaluator: candidate action sequences scored by imagined rollouts.
+
+``LatentEvaluator(model, belief, horizon)`` holds the current belief (filtered from the real
+observations and actions so far) and scores candidates ``[N, H, A]`` (one environment, belief
+batch 1) or ``[E, N, H, A]`` (E environments, belief batch E: environment e's candidates are
+imagined from belief e only) with one batched prior rollout of E·N·m latent transitions per step.
+With m ``particles`` each candidate is imagined m times with sampled stochastic states and its
+return is the Monte Carlo mean Û = (1/m) Σ R⁽ⁱ⁾, standard error σ/√m (``rollout().stderr``).
+
+The belief is data: build a new evaluator per decision, or assign ``evaluator.state``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from planner.protocols import Rollout, batch_dims
+from world_model.rssm import RSSM, LatentState
+
+
+class LatentEvaluator:
+    """Scores action sequences by the discounted sum of rewards the RSSM imagines for them.
+
+    Args:
+        model: a trained RSSM (its device is where rollouts run).
+        state: the belief ``[E]`` (deter ``[E, D]``, stoch ``[E, S]``); E = 1 for one environment.
+        horizon: H, steps per candidate.
+        particles: m, imagined rollouts per candidate (sampled prior states), averaged.
+        discount: γ; the return is Σ_t γ^t r̂_{t+1}.
+        sample: sample the prior's stochastic state (PlaNet); False follows its mean (needs m = 1).
+        seed: seeds the evaluator's own generator for the sampling noise.
+    """
+
+    def __init__(
+        self,
+        model: RSSM,
+        state: LatentState,
+        horizon: int,
+        particles: int = 1,
+        discount: float = 1.0,
+        sample: bool = True,
+        seed: int = 0,
+    ) -> None:
+        if horizon < 1 or particles < 1:
+            raise ValueError(f"horizon and particles must be >= 1, got {horizon}, {particles}")
+        if not sample and particles > 1:
+            raise ValueError(f"particles={particles} needs sample=True (mean rollouts are all the same)")
+        if not 0.0 < discount <= 1.0:
+            raise ValueError(f"discount must be in (0, 1], got {discount}")
+        self.model = model
+        self.state = state
+        self.horizon, self.particles, self.discount, self.sample = int(horizon), int(particles), discount, sample
+        self.shape: tuple[int, ...] = (self.horizon, model.action_dim)
+        self.generator = torch.Generator(device=model.device)
+        self.generator.manual_seed(int(seed))
+        self._weights = discount ** torch.arange(self.horizon, dtype=torch.float32, device=model.device)
+
+    def evaluate(self, candidates: Tensor) -> Tensor:
+        """``[N, H, A] -> [N]`` or ``[E, N, H, A] -> [E, N]`` predicted returns."""
+        return self._run(candidates, decode=False).returns
+
+    def rollout(self, candidates: Tensor, decode: bool = True) -> Rollout:
+        """Returns, mean per-step rewards ``[(E,) N, H]``, stderr (m > 1) and, with ``decode``, the decoded
+        imagined observations of the first particle ``[(E,) N, H, ...]`` (uint8 frames for pixel models,
+        proprio vectors in raw units otherwise). Decoding costs a decoder pass per step: pass the few
+        candidates you want to show."""
+        return self._run(candidates, decode=decode)
+
+    @torch.no_grad()
+    def _run(self, candidates: Tensor, decode: bool) -> Rollout:
+        lead = batch_dims(candidates, self.shape, "LatentEvaluator")
+        E = self.state.deter.shape[0]
+        if len(lead) == 1 and E != 1:
+            raise ValueError(f"LatentEvaluator: candidates [N, H, A] need a belief of batch 1, it has {E}; "
+                             f"pass [E={E}, N, H, A]")  # fmt: skip
+        if len(lead) == 2 and lead[0] != E:
+            raise ValueError(f"LatentEvaluator: candidates {list(candidates.shape)} are for {lead[0]} environments, "
+                             f"the belief has {E}")  # fmt: skip
+        e, n = (1, lead[0]) if len(lead) == 1 else lead
+        m, (H, A) = self.particles, self.shape
+        dev = self.model.device
+        # Order (env, candidate, particle) for both actions and start states, so they line up.
+        actions = candidates.to(dev, torch.float32).reshape(e, n, 1, H, A).expand(e, n, m, H, A).reshape(-1, H, A)
+        start = LatentState(*(x.to(dev)[:, None, None].expand(e, n, m, x.shape[-1]).reshape(e * n * m, -1)
+                              for x in self.state))  # fmt: skip
+        states = self.model.imagine(start, actions, sample=self.sample, generator=self.generator)
+        rewards = self.model.reward(states).reshape(e, n, m, H)
+        per_particle = (rewards * self._weights).sum(-1)  # [e, n, m]
+        returns = per_particle.mean(-1)
+        stderr = per_particle.std(-1, correction=1) / math.sqrt(m) if m > 1 else None
+        shown = None
+        if decode:
+            first = LatentState(*(x.reshape(e, n, m, H, -1)[:, :, 0] for x in states))
+            shown = self.model.to_observation(self.model.decode(first))
+        out_dev = candidates.device
+
+        def out(x: Tensor | None) -> Tensor | None:
+            if x is None:
+                return None
+            x = x.to(out_dev)
+            return x[0] if len(lead) == 1 else x
+
+        return Rollout(returns=out(returns), rewards=out(rewards.mean(2)), states=out(shown), stderr=out(stderr))

@@ -1,0 +1,303 @@
+"""Training the RSSM: the ELBO, one optimizer step, validation metrics and the training loop.
+
+The loop takes an iterator of batches (``{"obs" or "pixels": [B, L, ...], "action": [B, L, A],
+"reward": [B, L]}`` as numpy arrays or tensors) so it knows nothing about where data lives; the
+train-model script hands it the sequence sampler wrapped in ``BlockSeededBatches``, which makes the
+batch drawn at step i a function of (seed, i) alone — what lets ``--resume`` reproduce an
+uninterrupted run exactly.
+
+Presets (``PRESETS[name] -> (RSSMConfig, TrainConfig)``):
+
+* ``planet`` — PlaNet's: GRU 200, stochastic 30, hidden 200, batch 50 × length 50, Adam lr 1e-3,
+  eps 1e-4, clip 1000, free nats 3, reward loss × 10.
+* ``cpu`` (default) — the same model sizes and optimizer, batch 16 × length 32: a real PlaNet-sized
+  model whose updates are ~5× cheaper, which trains on two CPU cores in minutes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from world_model.rssm import RSSM, RSSM_PRESETS, RSSMConfig, kl_divergence
+
+NONFINITE_POLICIES = ("stop", "skip")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How the RSSM is trained (PlaNet's optimizer and loss settings by default)."""
+
+    batch: int = 16
+    """Sequences per batch (B)."""
+    length: int = 32
+    """Steps per sequence (L)."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    eps: float = 1e-4
+    """Adam epsilon."""
+    grad_clip: float = 1000.0
+    """Global gradient-norm clip."""
+    free_nats: float = 3.0
+    """The KL term is max(KL, free_nats): below it the posterior is not pulled toward the prior."""
+    kl_scale: float = 1.0
+    """Weight of the (clamped) KL term."""
+    reward_scale: float = 10.0
+    """Weight of the reward term (PlaNet's official code uses 10)."""
+    openloop_horizon: int = 12
+    """Steps rewards are predicted open loop in validation (PlaNet's planning horizon)."""
+    on_nonfinite: str = "stop"
+    """A non-finite loss or gradient: ``stop`` (raise, keep the last checkpoint) or ``skip`` the batch."""
+
+
+TRAIN_PRESETS: dict[str, TrainConfig] = {
+    "planet": TrainConfig(batch=50, length=50),
+    "cpu": TrainConfig(batch=16, length=32),
+}
+PRESETS: dict[str, tuple[RSSMConfig, TrainConfig]] = {k: (RSSM_PRESETS[k], TRAIN_PRESETS[k]) for k in TRAIN_PRESETS}
+
+
+class NonFiniteLossError(RuntimeError):
+    """A training step produced a non-finite loss or gradient; no update was applied."""
+
+    def __init__(self, step: int, values: Mapping[str, float]) -> None:
+        parts = ", ".join(f"{k}={v:.4g}" for k, v in values.items())
+        super().__init__(f"non-finite loss at step {step} ({parts})")
+        self.step = step
+        self.values = dict(values)
+
+
+def obs_key(model: RSSM) -> str:
+    """The batch key holding this model's observations."""
+    return "pixels" if model.obs_kind == "pixels" else "obs"
+
+
+def batch_tensors(model: RSSM, batch: Mapping[str, Any]) -> tuple[Tensor, Tensor, Tensor]:
+    """``(obs [B, L, ...], action [B, L, A], reward [B, L])`` on the model's device."""
+    key = obs_key(model)
+    if key not in batch:
+        raise KeyError(f"batch has no {key!r} for a {model.obs_kind} model (keys: {sorted(batch)})")
+    dev = model.device
+    obs = batch[key]
+    obs = obs.to(dev) if isinstance(obs, Tensor) else torch.from_numpy(np.asarray(obs)).to(dev)
+    action = torch.as_tensor(batch["action"], dtype=torch.float32, device=dev)
+    reward = torch.as_tensor(batch["reward"], dtype=torch.float32, device=dev)
+    B, L = action.shape[:2]
+    assert tuple(reward.shape) == (B, L), f"reward must be [B, L] = [{B}, {L}], got {list(reward.shape)}"
+    return obs, action, reward
+
+
+def elbo(
+    model: RSSM,
+    obs: Tensor,
+    action: Tensor,
+    reward: Tensor,
+    config: TrainConfig,
+    generator: torch.Generator | None = None,
+    sample: bool = True,
+) -> tuple[Tensor, dict[str, Tensor]]:
+    """Negative ELBO (to minimize) of sequences ``[B, L, ...]`` and its parts (each averaged over B, L).
+
+    Observation and reward terms are unit-variance Gaussian negative log likelihoods (0.5 · squared
+    error, summed over observation dims, constants dropped); the KL is summed over the stochastic
+    dims, averaged, then clamped from below at ``free_nats``.
+    """
+    x = model.preprocess(obs, generator, dequantize=sample)
+    out = model.observe(model.encoder(x), action, embedded=True, sample=sample, generator=generator)
+    recon = model.decoder(out.states.features())
+    obs_nll = 0.5 * (recon - x).pow(2).flatten(2).sum(-1).mean()
+    reward_nll = 0.5 * (model.reward(out.states) - reward).pow(2).mean()
+    kl = kl_divergence(out.posterior, out.prior).mean()
+    loss = obs_nll + config.reward_scale * reward_nll + config.kl_scale * torch.clamp(kl, min=config.free_nats)
+    return loss, {"loss": loss, "obs_nll": obs_nll, "reward_nll": reward_nll, "kl": kl}
+
+
+def make_adam(model: RSSM, config: TrainConfig) -> torch.optim.Adam:
+    return torch.optim.Adam(model.parameters(), lr=config.lr, eps=config.eps)
+
+
+def train_step(
+    model: RSSM,
+    optimizer: torch.optim.Optimizer,
+    batch: Mapping[str, Any],
+    config: TrainConfig,
+    generator: torch.Generator | None = None,
+) -> tuple[dict[str, float], bool]:
+    """One update on ``batch``; returns the loss parts (and ``grad_norm``) and whether they were finite.
+
+    Nothing is applied when they are not, so the weights stay the last good ones.
+    """
+    model.train()
+    obs, action, reward = batch_tensors(model, batch)
+    loss, parts = elbo(model, obs, action, reward, config, generator)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+    names = [*parts, "grad_norm"]
+    values = dict(zip(names, torch.stack([*[p.detach() for p in parts.values()], norm]).tolist(), strict=True))
+    finite = all(math.isfinite(v) for v in values.values())
+    if finite:
+        optimizer.step()
+    else:
+        optimizer.zero_grad(set_to_none=True)
+    return values, finite
+
+
+@torch.no_grad()
+def evaluate(
+    model: RSSM,
+    batches: Sequence[Mapping[str, Any]],
+    reward_const: float,
+    config: TrainConfig,
+) -> dict[str, float]:
+    """Validation metrics over fixed ``batches`` (means over every step of every sequence).
+
+    * ``val_obs_mse``: per-dimension squared error of the decoded posterior mean, in model space
+      (normalized proprio units / [-0.5, 0.5] pixels).
+    * ``val_reward_mse``: one-step reward error from the posterior states.
+    * ``val_reward_mse_openloop``: the last ``openloop_horizon`` rewards of each sequence predicted
+      open loop (prior means) from the filtered state before them, under the true actions.
+    * ``val_reward_mse_const`` / ``val_reward_mse_const_openloop``: the same steps predicted by the
+      constant ``reward_const`` (the training mean): the baseline to beat.
+    * ``val_loss``, ``val_kl``: the ELBO terms with posterior/prior means.
+    """
+    model.eval()
+    H = config.openloop_horizon
+    sums: dict[str, float] = {}
+    for batch in batches:
+        obs, action, reward = batch_tensors(model, batch)
+        L = action.shape[1]
+        if L <= H:
+            raise ValueError(f"validation sequences need more than openloop_horizon={H} steps, got length {L}")
+        x = model.preprocess(obs)
+        out = model.observe(model.encoder(x), action, embedded=True, sample=False)
+        pred = model.reward(out.states)
+        start = out.states.at(L - H - 1)
+        openloop = model.reward(model.imagine(start, action[:, L - H :], sample=False))
+        kl = kl_divergence(out.posterior, out.prior).mean()
+        obs_err = (model.decoder(out.states.features()) - x).pow(2)
+        reward_nll = 0.5 * (pred - reward).pow(2).mean()
+        metrics = {
+            "val_loss": 0.5 * obs_err.flatten(2).sum(-1).mean()
+            + config.reward_scale * reward_nll
+            + config.kl_scale * torch.clamp(kl, min=config.free_nats),
+            "val_kl": kl,
+            "val_obs_mse": obs_err.mean(),
+            "val_reward_mse": (pred - reward).pow(2).mean(),
+            "val_reward_mse_openloop": (openloop - reward[:, L - H :]).pow(2).mean(),
+            "val_reward_mse_const": (reward_const - reward).pow(2).mean(),
+            "val_reward_mse_const_openloop": (reward_const - reward[:, L - H :]).pow(2).mean(),
+        }
+        values = torch.stack(list(metrics.values())).tolist()
+        for k, v in zip(metrics, values, strict=True):
+            sums[k] = sums.get(k, 0.0) + v
+    return {k: v / len(batches) for k, v in sums.items()}
+
+
+def observation_stats(observations: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-dimension mean and std ``[obs_dim]`` over every row of the given episodes ``[T_i, obs_dim]``."""
+    stacked = np.concatenate([np.asarray(o, dtype=np.float64).reshape(len(o), -1) for o in observations], 0)
+    return stacked.mean(0).astype(np.float32), stacked.std(0).astype(np.float32)
+
+
+class Reseedable(Protocol):
+    def reseed(self, seed: int) -> None: ...
+
+    def sample(self) -> Mapping[str, Any]: ...
+
+
+def block_seed(seed: int, block: int) -> int:
+    """The sampler seed of batch block ``block`` of a run seeded ``seed`` (independent streams per block)."""
+    return int(np.random.SeedSequence([int(seed), int(block)]).generate_state(1)[0])
+
+
+class BlockSeededBatches(Iterator[Mapping[str, Any]]):
+    """Batches from ``sampler`` such that batch i (0-based) depends only on ``(seed, i)``.
+
+    The sampler is reseeded with ``block_seed(seed, i // block)`` at every multiple of ``block``;
+    starting at ``start`` reseeds for its block and draws (and drops) the ``start % block`` batches
+    before it, so a resumed run sees exactly the batches an uninterrupted one would.
+    """
+
+    def __init__(self, sampler: Reseedable, seed: int, block: int, start: int = 0) -> None:
+        if block < 1:
+            raise ValueError(f"block must be >= 1, got {block}")
+        self.sampler, self.seed, self.block = sampler, int(seed), int(block)
+        self.index = start - start % block
+        while self.index < start:
+            next(self)
+
+    def __next__(self) -> Mapping[str, Any]:
+        if self.index % self.block == 0:
+            self.sampler.reseed(block_seed(self.seed, self.index // self.block))
+        self.index += 1
+        return self.sampler.sample()
+
+
+@dataclass
+class TrainResult:
+    """Where ``train`` stopped."""
+
+    step: int
+    """The last completed step."""
+    stopped: bool
+    """True when ``should_stop`` ended the loop before ``steps``."""
+    skipped: int
+    """Batches skipped for non-finite losses so far (cumulative, including ``skipped`` passed in)."""
+    last: dict[str, float]
+    """The last step's loss parts (empty if no step ran)."""
+
+
+def train(
+    model: RSSM,
+    optimizer: torch.optim.Optimizer,
+    batches: Iterator[Mapping[str, Any]],
+    config: TrainConfig,
+    *,
+    steps: int,
+    start_step: int = 0,
+    generator: torch.Generator | None = None,
+    eval_every: int = 0,
+    evaluate_fn: Callable[[], dict[str, float]] | None = None,
+    checkpoint_every: int = 0,
+    save: Callable[[int, int], None] | None = None,
+    on_metrics: Callable[[int, dict[str, float]], None] | None = None,
+    on_step: Callable[[int, dict[str, float]], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    skipped: int = 0,
+) -> TrainResult:
+    """Train from ``start_step`` until ``steps`` updates in total.
+
+    After step s: ``on_step(s, parts)``; every ``eval_every`` steps and at the last one
+    ``on_metrics(s, {"step", "loss", "obs_nll", "reward_nll", "kl", "grad_norm", "skipped",
+    **evaluate_fn()})``; every ``checkpoint_every`` steps and at the last one ``save(s, skipped)``.
+    ``should_stop()`` is polled before each step (e.g. set by SIGINT); the caller saves then.
+
+    Raises:
+        NonFiniteLossError: a non-finite step under ``on_nonfinite="stop"`` (nothing saved for it).
+    """
+    if config.on_nonfinite not in NONFINITE_POLICIES:
+        raise ValueError(f"on_nonfinite must be one of {NONFINITE_POLICIES}, got {config.on_nonfinite!r}")
+    step, last = start_step, {}
+    for s in range(start_step + 1, steps + 1):
+        if should_stop is not None and should_stop():
+            return TrainResult(step, True, skipped, last)
+        values, finite = train_step(model, optimizer, next(batches), config, generator)
+        if not finite:
+            if config.on_nonfinite == "stop":
+                raise NonFiniteLossError(s, values)
+            skipped += 1
+        step, last = s, values
+        if on_step is not None:
+            on_step(s, values)
+        if evaluate_fn is not None and on_metrics is not None and ((eval_every and s % eval_every == 0) or s == steps):
+            on_metrics(s, {"step": s, **values, "skipped": skipped, **evaluate_fn()})
+        if save is not None and ((checkpoint_every and s % checkpoint_every == 0) or s == steps):
+            save(s, skipped)
+    return TrainResult(step, False, skipped, last)
