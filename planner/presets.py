@@ -24,14 +24,19 @@ class PlannerPreset:
     """Candidates refit to per iteration (K)."""
     iterations: int
     """Optimizer iterations per decision (I)."""
+    warm_start: bool
+    """Shift the last plan one step as the next decision's start (else start afresh, as PlaNet does)."""
 
 
 PRESETS: dict[str, PlannerPreset] = {
     # PlaNet (Hafner et al. 2019): 120k imagined transitions per decision.
-    "planet": PlannerPreset(horizon=12, population=1000, elites=100, iterations=10),
+    "planet": PlannerPreset(horizon=12, population=1000, elites=100, iterations=10, warm_start=False),
     # 4.8k transitions per decision; a numpy CEM with the true cartpole simulator scored ~828 here.
-    "cpu": PlannerPreset(horizon=12, population=100, elites=10, iterations=4),
+    "cpu": PlannerPreset(horizon=12, population=100, elites=10, iterations=4, warm_start=True),
 }
+
+
+_SHARED = ("population", "elites", "iterations")
 
 
 def options_for(optimizer: str, preset: PlannerPreset, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -51,7 +56,7 @@ def options_for(optimizer: str, preset: PlannerPreset, overrides: dict[str, Any]
             f"optimizer {optimizer!r} does not use {', '.join('--' + k for k in unused)}; "
             f"it accepts: {', '.join(sorted(accepted)) or 'none'}"
         )
-    options = {k: v for k, v in asdict(preset).items() if k in accepted}
+    options = {k: v for k, v in asdict(preset).items() if k in accepted and k in _SHARED}
     options.update(overrides)
     # A preset's elite count must still fit a smaller population the user chose.
     if "elites" in options and "elites" not in overrides and "population" in options:

@@ -20,6 +20,9 @@ from typing import Any
 os.environ.setdefault("MUJOCO_GL", "egl")
 if os.environ["MUJOCO_GL"] == "egl":
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+# dm-control/absl chatter (e.g. mujoco 4's "settotalmass is deprecated") would break one-line errors.
+os.environ.setdefault("ABSL_MIN_LOG_LEVEL", "2")
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 # The project's root (one up from scripts/) so `python scripts/x.py` finds the packages uninstalled.
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -30,6 +33,13 @@ class UsageError(Exception):
 
 class RunError(Exception):
     """Something failed that is not a usage error (bad file contents, environment): exit 1."""
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse that reports bad arguments as one line (UsageError, exit 2) instead of usage + message."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise UsageError(message)
 
 
 def run_main(main: Callable[[list[str] | None], int | None], argv: list[str] | None = None) -> None:

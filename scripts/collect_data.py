@@ -13,18 +13,11 @@ import argparse
 from pathlib import Path
 
 import _cli  # first: sets MUJOCO_GL and puts the project root on sys.path
-from _cli import RunError, UsageError, nonnegative_int, positive_int, run_main
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports bad arguments as one line (UsageError, exit 2) instead of usage + message."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        raise UsageError(message)
+from _cli import ArgumentParser, RunError, UsageError, nonnegative_int, positive_int, run_main
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = _Parser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", required=True, help="domain-task, e.g. cartpole-swingup, cup-catch, finger-turn_easy")
     p.add_argument("--episodes", required=True, type=positive_int, help="episodes to add")
     p.add_argument("--out", required=True, type=Path, help="dataset folder (created, or appended to)")

@@ -192,7 +192,8 @@ def lqr_race(names: list[str], seeds: int, budget: int, horizon: int, tolerance:
                                          seed=seed, **OPTIONS_LQR.get(name, {}))
             within = (1 + tolerance) * optimum
             out = run_budget(opt, evaluator.evaluate, budget, lambda c, r, w=within: -r <= w)
-            best_cost = -out["best_return"]
+            # The exact (float64) cost of the best candidate, not its float32 return.
+            best_cost = float(world.cost(x0, out["best_candidate"])) if out["best_candidate"] is not None else math.inf
             runs.append({"optimizer": name, "seed": seed, "x0": x0.tolist(), "optimal_cost": optimum,
                          "best_cost": best_cost, "gap": best_cost / optimum - 1,
                          "evaluations": out["evaluations"], "first_hit": out["first_hit"]})
@@ -249,6 +250,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--optimizers", default="all", help="comma-separated registry names, or all (default)")
     parser.add_argument("--out", type=Path, default=None, help="folder for results.json (default: print only)")
     args = parser.parse_args(argv)
+    # Batches here are tiny: intra-op threads only add synchronization (a reduction over 5 numbers
+    # took ~3 ms with 2 threads on the project's machines, 16 µs with one).
+    torch.set_num_threads(1)
 
     if args.terrain != "all" and args.terrain not in TERRAINS:
         raise _cli.UsageError(f"--terrain {args.terrain!r} is not one of: {', '.join(TERRAINS)}, all")

@@ -25,7 +25,7 @@ from typing import Any
 import _cli
 from _cli import RunError, UsageError, atomic_write_text, nonnegative_int, positive_int, prepare_out, run_main
 
-PRESET_NAMES = ("cpu", "planet")
+PRESET_NAMES = ("cpu", "planet", "tiny")
 METRICS = "metrics.jsonl"
 
 
@@ -53,7 +53,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--out", required=True, type=Path, help="run folder: latest.pt, metrics.jsonl")
     p.add_argument("--steps", required=True, type=positive_int, help="total updates to reach")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
-    p.add_argument("--preset", choices=PRESET_NAMES, default=None, help="model and batch sizes (default cpu)")
+    p.add_argument("--preset", choices=PRESET_NAMES, default=None, help="model and batch sizes (default cpu; tiny for smoke runs)")
     p.add_argument("--seed", type=nonnegative_int, default=None, help="seed (default 0)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where to train (default cpu)")
     p.add_argument("--eval-every", type=positive_int, default=500, help="steps between validations (default 500)")

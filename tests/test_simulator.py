@@ -125,13 +125,16 @@ def test_batched_environments_line_up_with_their_own_candidates(name: str) -> No
         for env in envs:
             named = env.physics.named
             named.model.geom_pos["target", :2] = named.data.geom_xpos["finger", :2]
+    for k, env in enumerate(envs):  # and different dynamics in each model
+        env.physics.model.actuator_gear[:, 0] *= 1 + k
     h, a = 4, envs[0].action_shape[0]
     ev = SimulatorEvaluator.from_env(envs[0].dm_env, h, envs[0].action_repeat)
     cand = torch.stack([_candidates(5, h, a, seed=10 + k) * 0.3 for k in range(3)])  # [E=3, N=5, H, A]
     ev.capture([e.physics for e in envs])
     batched = ev.rollout(cand)
     assert batched.returns.shape == (3, 5) and batched.rewards.shape == (3, 5, h)
-    assert (batched.returns > 0).all()
+    if name == "reacher-easy":
+        assert (batched.returns > 0).all()  # each env scored against its own target
     for k, env in enumerate(envs):
         ev.capture(env.physics)
         torch.testing.assert_close(batched.returns[k], ev.evaluate(cand[k]), rtol=0, atol=0)

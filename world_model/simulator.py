@@ -16,8 +16,10 @@ Timing of one candidate ``[H, A]`` (``r`` = action repeat, ``s`` = n_sub_steps):
 
 Model-side randomization (reacher's target, finger's damping) lives in the ``MjModel``, which is
 used directly (never copied), so rollouts always see the environment's current episode. A rollout
-that diverges (MuJoCo resets a bad state, or the state goes non-finite) gets NaN rewards from that
-control step on, and so a NaN return, which the optimizers treat as the worst.
+that diverges (MuJoCo's bad-state check resets it and the rollout stops, which shows as simulated
+time not advancing as it should; or the state goes non-finite) gets NaN rewards from that control
+step on, and so a NaN return, which the optimizers treat as the worst; so does a candidate with a
+non-finite action.
 """
 
 from __future__ import annotations
@@ -152,6 +154,8 @@ class SimulatorEvaluator:
     def rollout(self, candidates: Tensor, with_states: bool = True) -> Rollout:
         """Returns, per-decision rewards ``[N, H]`` and states ``[N, H, nq + nv]`` (qpos ‖ qvel after each decision)."""
         lead = batch_dims(candidates, self.shape, "SimulatorEvaluator")
+        if self._pool is None:
+            raise RuntimeError("SimulatorEvaluator: used after close()")
         e = lead[0] if len(lead) == 2 else 1
         if len(lead) == 1 and self._batched:
             raise ValueError(
@@ -185,7 +189,7 @@ class SimulatorEvaluator:
         at_end = state[:, ends]  # [EN, H·r, nstate]
         ctrl = np.repeat(actions, r, axis=1)  # [EN, H·r, A]: control applied in each control step
 
-        # Divergence: MuJoCo resets a bad state (time jumps back) or the state goes non-finite.
+        # Divergence: after MuJoCo's bad-state reset, time no longer matches t0 + steps·dt.
         t0 = np.repeat(self._states[:, 0], n)[:, None]
         dt = self._models[0].opt.timestep
         expected = t0 + (ends + 1)[None] * dt

@@ -105,7 +105,7 @@ TRAPS_PIECES = (
 def _traps(points: Tensor) -> Tensor:
     p = points.new_tensor(TRAPS_PIECES)  # [K, 4]
     d2 = ((points.unsqueeze(-2) - p[:, :2]) ** 2).sum(-1)  # [..., K]
-    return (p[:, 2] - d2 / p[:, 3] ** 2).max(-1).values
+    return (p[:, 2] - d2 / p[:, 3] ** 2).amax(-1)
 
 
 RUGGED_OPTIMUM = (1.3, -0.7)

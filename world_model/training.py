@@ -12,6 +12,8 @@ Presets (``PRESETS[name] -> (RSSMConfig, TrainConfig)``):
   eps 1e-4, clip 1000, free nats 3, reward loss × 10.
 * ``cpu`` (default) — the same model sizes and optimizer, batch 16 × length 32: a real PlaNet-sized
   model whose updates are ~5× cheaper, which trains on two CPU cores in minutes.
+* ``tiny`` — GRU 32, stochastic 8, hidden 32 (one layer), conv depth 4, batch 8 × length 20: tests and
+  smoke runs only.
 """
 
 from __future__ import annotations
@@ -59,6 +61,7 @@ class TrainConfig:
 TRAIN_PRESETS: dict[str, TrainConfig] = {
     "planet": TrainConfig(batch=50, length=50),
     "cpu": TrainConfig(batch=16, length=32),
+    "tiny": TrainConfig(batch=8, length=20),
 }
 PRESETS: dict[str, tuple[RSSMConfig, TrainConfig]] = {k: (RSSM_PRESETS[k], TRAIN_PRESETS[k]) for k in TRAIN_PRESETS}
 

@@ -19,7 +19,9 @@ Numerics. Internal state is float64; candidates are returned in the bounds' dtyp
 eigendecomposition is refreshed lazily (every ``1 / (10 d (c_1 + c_μ))`` generations, at least
 every generation for small d) as in the tutorial. σ is capped so the widest axis of the sampling
 distribution is at most the box's full width (2 in ``u``): beyond that almost every sample is
-clipped onto a face and more spread carries no information.
+clipped onto a face and more spread carries no information. For long stagnation, C's overall
+scale is moved into σ when it drifts outside [1e-8, 1e8] (σ²C unchanged), σ has a floor of 1e-20
+and one generation changes σ by at most a factor e.
 
 Solution: the distribution mean (the standard CMA-ES estimate; the best candidate ever told is
 kept by the base class as ``best_candidate``).

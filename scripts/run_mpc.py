@@ -1,0 +1,181 @@
+"""Run the receding-horizon agent on a real dm-control task, planning through a model.
+
+    python scripts/run_mpc.py --task cartpole-swingup --model sim --optimizer cem --episodes 5 --preset cpu
+    python scripts/run_mpc.py --model runs/model --optimizer icem --episodes 3
+
+``--model sim`` plans through MuJoCo itself (the true simulator); a folder plans through the RSSM
+trained there (``latest.pt``). Every decision the optimizer searches action sequences [N, H, A],
+the first action is executed, and the next decision warm-starts from the shifted plan (or starts
+afresh, as PlaNet does). Writes OUT/results.json (updated after every episode) and
+OUT/recording.rrd (``--rerun``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import _cli  # first: sets MUJOCO_GL and puts the project root on sys.path
+from _cli import ArgumentParser, RunError, UsageError, nonnegative_int, positive_int, run_main
+
+PRESET_NAMES = ("planet", "cpu")
+RESULTS = "results.json"
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default=None, help="domain-task, e.g. cartpole-swingup (default: the model's task)")
+    p.add_argument("--model", required=True, help="'sim' (MuJoCo itself) or a train-model OUT folder")
+    p.add_argument("--optimizer", default="cem", help="a registered optimizer (default cem)")
+    p.add_argument("--episodes", type=positive_int, default=5, help="episodes to run (default 5)")
+    p.add_argument("--preset", choices=PRESET_NAMES, default="planet", help="planning budget (default planet)")
+    p.add_argument("--horizon", type=positive_int, default=None, help="decisions planned ahead (H)")
+    p.add_argument("--population", type=positive_int, default=None, help="candidates per iteration (N)")
+    p.add_argument("--elites", type=positive_int, default=None, help="candidates refit to (K)")
+    p.add_argument("--iterations", type=positive_int, default=None, help="optimizer iterations per decision (I)")
+    p.add_argument("--warm-start", choices=("on", "off"), default=None, help="shift the last plan (default: preset)")
+    p.add_argument("--noise", type=float, default=0.0, help="std of Gaussian noise on executed actions (default 0)")
+    p.add_argument("--particles", type=positive_int, default=1, help="imagined rollouts per candidate (model only)")
+    p.add_argument("--episode-steps", type=positive_int, default=1000, help="env steps per episode (default 1000)")
+    p.add_argument("--action-repeat", type=positive_int, default=None, help="with sim: env steps per decision")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of env, planner and noise (default 0)")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where the model plans (default cpu)")
+    p.add_argument("--out", type=Path, default=None, help="run folder (default runs/mpc-TASK-OPTIMIZER-TIME)")
+    p.add_argument("--rerun", choices=("save", "spawn", "off"), default="save", help="recording (default save)")
+    p.add_argument("--rerun-every", type=positive_int, default=10, help="full detail every k-th decision")
+    args = p.parse_args(argv)
+    if not (math.isfinite(args.noise) and args.noise >= 0):
+        raise UsageError(f"--noise must be a finite number >= 0, got {args.noise}")
+    if args.model != "sim" and args.action_repeat is not None:
+        raise UsageError("--action-repeat applies to --model sim only; a trained model fixes its repeat")
+    if args.model == "sim" and args.task is None:
+        raise UsageError("--task is required with --model sim")
+    if args.model == "sim" and args.particles != 1:
+        raise UsageError("--particles applies to a trained model only; the simulator is deterministic")
+    return args
+
+
+def build_planner(args: argparse.Namespace, action_shape: tuple[int, ...], low: Any, high: Any) -> tuple[Any, dict]:
+    """The MPC controller the flags ask for, and every planner setting in force."""
+    from planner import OPTIMIZERS, make_optimizer
+    from planner.mpc import MPC
+    from planner.presets import PRESETS, options_for
+
+    if args.optimizer not in OPTIMIZERS:
+        raise UsageError(f"--optimizer: unknown {args.optimizer!r}; choose from: {', '.join(OPTIMIZERS)}")
+    preset = PRESETS[args.preset]
+    given = {k: getattr(args, k) for k in ("population", "elites", "iterations") if getattr(args, k) is not None}
+    try:
+        options = options_for(args.optimizer, preset, given)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    horizon = args.horizon or preset.horizon
+    warm = preset.warm_start if args.warm_start is None else args.warm_start == "on"
+    shape = (horizon, *action_shape)
+    try:
+        opt = make_optimizer(args.optimizer, shape=shape, low=low, high=high, seed=args.seed, device=args.device,
+                             **options)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    mpc = MPC(opt, warm_start=warm, noise_std=args.noise, seed=args.seed)
+    settings = {"preset": args.preset, "horizon": horizon, "warm_start": warm, "noise": args.noise,
+                "particles": args.particles, "iterations": opt.iterations, **opt.options}
+    return mpc, settings
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    out = args.out or Path("runs") / f"mpc-{args.task or 'model'}-{args.optimizer}-{time.strftime('%Y%m%d-%H%M%S')}"
+    if args.model != "sim" and not Path(args.model).exists():
+        raise UsageError(f"--model {args.model}: no such folder; give 'sim' or a train-model OUT folder")
+
+    import numpy as np
+    import torch
+    from tqdm import tqdm
+
+    from data.envs import RenderError, UnknownTaskError, default_action_repeat, make_env
+
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise UsageError("--device cuda: no CUDA device is available here; use --device cpu")
+    model = spec = None
+    if args.model != "sim":
+        from world_model.checkpoint import CheckpointError, load_model
+
+        try:
+            model, spec = load_model(args.model, expect_task=None, device=args.device)
+        except CheckpointError as e:
+            raise UsageError(f"--model: {e}") from None
+        if args.task is None:
+            args.task = spec.task
+    try:
+        repeat = spec.action_repeat if spec is not None else (args.action_repeat or default_action_repeat(args.task))
+        env = make_env(args.task, seed=args.seed, action_repeat=repeat, pixels=spec is not None and
+                       spec.obs_kind == "pixels", episode_steps=args.episode_steps)
+    except UnknownTaskError as e:
+        raise UsageError(f"--task: {e}") from None
+    except RenderError as e:
+        raise RunError(str(e)) from None
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    if spec is not None and (spec.task != env.task or tuple(spec.obs_shape) != tuple(env.obs_shape)):
+        raise UsageError(
+            f"--model {args.model} was trained on {spec.task} with observations {list(spec.obs_shape)}, "
+            f"but --task {env.task} gives {list(env.obs_shape)}"
+        )
+    mpc, settings = build_planner(args, tuple(env.action_shape), env.action_low, env.action_high)
+    out = _cli.prepare_out(out, markers=(RESULTS,))
+
+    from world_model.agent import LatentAgent, SimulatorAgent
+
+    agent = (SimulatorAgent(env, mpc, repeat) if model is None
+             else LatentAgent(model, mpc, particles=args.particles, seed=args.seed))
+    results: dict[str, Any] = {
+        "task": env.task, "optimizer": args.optimizer, "settings": settings, "model": args.model, "seed": args.seed,
+        "action_repeat": repeat, "episode_steps": args.episode_steps,
+        "returns": [], "mean": None, "stderr": None, "env_steps": 0, "decisions": 0, "ms_per_decision": None,
+    }
+    plan_ms: list[float] = []
+    total = args.episodes * env.max_decisions
+    try:
+        with tqdm(total=total, unit="dec", desc=f"{env.task} {args.optimizer}", dynamic_ncols=True) as bar:
+            for episode in range(args.episodes):
+                agent.reset()
+                obs = env.reset(seed=args.seed * 10_007 + episode)
+                ret, done = 0.0, False
+                while not done:
+                    action = agent(obs)
+                    plan_ms.append(mpc.last_plan.time_ms)
+                    obs, reward, done = env.step(action)
+                    ret += reward
+                    results["decisions"] += 1
+                    results["env_steps"] += repeat
+                    bar.update(1)
+                    bar.set_postfix(ep=episode, env_step=results["env_steps"], ret=f"{ret:.1f}",
+                                    plan_ms=f"{plan_ms[-1]:.0f}")
+                results["returns"].append(ret)
+                results.update(summarize(results["returns"]), ms_per_decision=float(np.mean(plan_ms)))
+                _cli.atomic_write_json(out / RESULTS, results)
+    finally:
+        if isinstance(agent, SimulatorAgent):
+            agent.close()
+    print(
+        f"{env.task} {args.optimizer} model={args.model}: return {results['mean']:.1f} ± {results['stderr'] or 0:.1f} "
+        f"over {args.episodes} episodes, {results['ms_per_decision']:.0f} ms/decision -> {out / RESULTS}"
+    )
+    return 0
+
+
+def summarize(returns: list[float]) -> dict[str, float | None]:
+    """Mean and standard error σ/√m (σ the sample standard deviation; None for one episode)."""
+    import numpy as np
+
+    r = np.asarray(returns, dtype=np.float64)
+    stderr = float(r.std(ddof=1) / math.sqrt(len(r))) if len(r) > 1 else None
+    return {"mean": float(r.mean()), "stderr": stderr}
+
+
+if __name__ == "__main__":
+    run_main(main)

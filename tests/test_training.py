@@ -1,0 +1,168 @@
+"""Training the RSSM on real random cartpole-swingup data; checkpoints; the latent evaluator driving CEM."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import planner
+from data.collect import episode_seeds, random_policy, run_episode
+from data.envs import make_env
+from data.sampler import SequenceSampler
+from data.store import DatasetMeta, EpisodeStore
+from world_model.checkpoint import CheckpointError, ModelSpec, load_model, read_checkpoint, save_checkpoint
+from world_model.evaluators import LatentEvaluator
+from world_model.rssm import RSSM, RSSMConfig
+from world_model.training import (
+    BlockSeededBatches,
+    NonFiniteLossError,
+    TrainConfig,
+    evaluate,
+    make_adam,
+    observation_stats,
+    train,
+)
+
+MODEL = RSSMConfig(deter=32, stoch=8, hidden=32, layers=1, embed=32)
+CONFIG = TrainConfig(batch=16, length=20, openloop_horizon=8)
+
+
+def collect(root: Path, task: str, episodes: int, env_steps: int) -> EpisodeStore:
+    env = make_env(task, episode_steps=env_steps)
+    store = EpisodeStore.create_or_open(root, DatasetMeta.from_env(env))
+    for i in range(episodes):
+        init_seed, policy_seed = episode_seeds(0, i)
+        store.append(run_episode(env, random_policy(env, policy_seed), seed=init_seed))
+    return store
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory: pytest.TempPathFactory) -> EpisodeStore:
+    """6 random episodes of 200 env steps (25 decisions each); the last one is held out."""
+    return collect(tmp_path_factory.mktemp("cartpole"), "cartpole-swingup", 6, 200)
+
+
+def build(store: EpisodeStore, seed: int = 0) -> tuple[RSSM, float]:
+    torch.manual_seed(seed)
+    spec = ModelSpec.from_meta(store.meta)
+    model = RSSM.from_config(MODEL, spec.obs_kind, spec.obs_shape, spec.action_dim)
+    episodes = [store.load(i) for i in store.indices()[:-1]]
+    mean, std = observation_stats([ep["obs"] for ep in episodes])
+    model.set_normalization(torch.from_numpy(mean), torch.from_numpy(std))
+    return model, float(np.concatenate([ep["reward"] for ep in episodes]).mean())
+
+
+@pytest.fixture(scope="module")
+def trained(store: EpisodeStore) -> tuple[RSSM, float, list[dict]]:
+    model, const = build(store)
+    sampler = SequenceSampler(store, CONFIG.batch, CONFIG.length, episodes=store.indices()[:-1])
+    val = SequenceSampler(store, 32, CONFIG.length, seed=1, episodes=store.indices()[-1:])
+    val_batches = [val.sample() for _ in range(2)]
+    records = []
+    train(
+        model, make_adam(model, CONFIG), BlockSeededBatches(sampler, 0, 100), CONFIG, steps=400,
+        generator=torch.Generator().manual_seed(0), eval_every=200,
+        evaluate_fn=lambda: evaluate(model, val_batches, const, CONFIG), on_metrics=lambda s, r: records.append(r),
+    )  # fmt: skip
+    return model.eval(), const, records
+
+
+def test_trained_model_beats_constant_reward_baseline(trained: tuple) -> None:
+    model, const, records = trained
+    assert [r["step"] for r in records] == [200, 400]
+    last = records[-1]
+    for key in ("loss", "val_obs_mse", "val_reward_mse", "val_reward_mse_openloop", "val_reward_mse_const"):
+        assert math.isfinite(last[key]), key
+    # Held-out one-step reward error well below predicting the training mean.
+    assert last["val_reward_mse"] < 0.5 * last["val_reward_mse_const"], last
+    assert last["val_obs_mse"] < 0.5  # normalized units: predicting the mean would score ~1
+    assert records[-1]["val_loss"] < records[0]["val_loss"]
+
+
+def test_observation_stats() -> None:
+    a, b = np.arange(6, dtype=np.float32).reshape(3, 2), np.ones((2, 2), np.float32)
+    mean, std = observation_stats([a, b])
+    both = np.concatenate([a, b])
+    np.testing.assert_allclose(mean, both.mean(0), rtol=1e-6)
+    np.testing.assert_allclose(std, both.std(0), rtol=1e-6)
+
+
+def test_block_seeded_batches_resume_mid_block(store: EpisodeStore) -> None:
+    def stream(start: int) -> BlockSeededBatches:
+        return BlockSeededBatches(SequenceSampler(store, 4, 10, seed=99), seed=7, block=3, start=start)
+
+    full = stream(0)
+    reference = [next(full)["action"] for _ in range(8)]
+    resumed = stream(5)
+    for i in range(5, 8):
+        torch.testing.assert_close(next(resumed)["action"], reference[i])
+    assert not torch.equal(reference[0], reference[3])  # blocks have their own streams
+
+
+def test_nonfinite_loss_stops_or_skips(store: EpisodeStore) -> None:
+    model, _ = build(store)
+    good = SequenceSampler(store, 4, 10).sample()
+    bad = {**good, "reward": good["reward"].clone()}
+    bad["reward"][0, 3] = float("nan")
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    opt = make_adam(model, CONFIG)
+    with pytest.raises(NonFiniteLossError, match="non-finite loss at step 2"):
+        train(model, opt, iter([good, bad, good]), CONFIG, steps=3, generator=torch.Generator())
+    after_one = {k: v.clone() for k, v in model.state_dict().items()}
+    assert any(not torch.equal(before[k], after_one[k]) for k in before)  # step 1 applied
+    skip = TrainConfig(**{**CONFIG.__dict__, "on_nonfinite": "skip"})
+    result = train(model, opt, iter([bad, good]), skip, steps=2, generator=torch.Generator())
+    assert result.skipped == 1 and result.step == 2
+    assert all(torch.isfinite(v).all() for v in model.state_dict().values())
+
+
+def test_checkpoint_round_trip_and_refusals(trained: tuple, store: EpisodeStore, tmp_path: Path) -> None:
+    model, _, _ = trained
+    spec = ModelSpec.from_meta(store.meta)
+    path = save_checkpoint(tmp_path, model, MODEL, spec, step=400, train_config=CONFIG)
+    assert path == tmp_path / "latest.pt" and not list(tmp_path.glob(".*tmp"))
+    loaded, loaded_spec = load_model(tmp_path, expect_task="cartpole-swingup", expect_obs_shape=spec.obs_shape)
+    assert loaded_spec == spec and read_checkpoint(path)["step"] == 400
+    batch = SequenceSampler(store, 2, 10, seed=3).sample()
+    with torch.no_grad():
+        a = model.reward(model.observe(batch["obs"], batch["action"], sample=False).states)
+        b = loaded.reward(loaded.observe(batch["obs"], batch["action"], sample=False).states)
+    assert torch.equal(a, b)
+    torch.testing.assert_close(loaded.obs_std, model.obs_std)
+    with pytest.raises(CheckpointError, match=r"'cartpole-swingup'.*'cheetah-run'"):
+        load_model(tmp_path, expect_task="cheetah-run")
+    with pytest.raises(CheckpointError, match=r"\[5\].*\[64, 64, 3\]"):
+        load_model(path, expect_obs_shape=(64, 64, 3))
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(CheckpointError, match="truncated.pt: unreadable or corrupt"):
+        load_model(truncated)
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        load_model(tmp_path / "missing")
+    assert issubclass(CheckpointError, ValueError)
+
+
+def test_latent_evaluator_drives_cem(trained: tuple, store: EpisodeStore) -> None:
+    """CEM through the trained model finds plans the model rates above random ones, within the bounds."""
+    model, _, _ = trained
+    ep = store.load(store.indices()[-1])
+    obs, act = torch.from_numpy(ep["obs"][None, :10]), torch.from_numpy(ep["action"][None, :10])
+    with torch.no_grad():
+        belief = model.observe(obs, act, sample=False).last
+    H = 8
+    evaluator = LatentEvaluator(model, belief, H, particles=2, seed=0)
+    low, high = store.meta.action_low[0], store.meta.action_high[0]
+    opt = planner.make_optimizer("cem", shape=evaluator.shape, low=low, high=high, seed=0,
+                                 population=200, elites=20, iterations=5)  # fmt: skip
+    result = planner.optimize(opt, evaluator)
+    assert result.solution.shape == (H, 1) and result.evaluations == 1000
+    assert (result.solution >= low).all() and (result.solution <= high).all()
+    random_plans = torch.rand(200, H, 1, generator=torch.Generator().manual_seed(1)) * (high - low) + low
+    scored = LatentEvaluator(model, belief, H, particles=8, seed=1)
+    plan_return = scored.evaluate(result.solution[None])[0]
+    assert plan_return > scored.evaluate(random_plans).mean() + 1.0, (plan_return, scored.evaluate(random_plans).mean())
+    assert result.history[-1]["best_so_far"] >= result.history[0]["best"]
