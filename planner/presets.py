@@ -33,6 +33,8 @@ PRESETS: dict[str, PlannerPreset] = {
     "planet": PlannerPreset(horizon=12, population=1000, elites=100, iterations=10, warm_start=False),
     # 4.8k transitions per decision; a numpy CEM with the true cartpole simulator scored ~828 here.
     "cpu": PlannerPreset(horizon=12, population=100, elites=10, iterations=4, warm_start=True),
+    # For smoke tests and CI only.
+    "tiny": PlannerPreset(horizon=6, population=20, elites=4, iterations=2, warm_start=True),
 }
 
 

@@ -130,3 +130,31 @@ def prepare_out(out: Path, *, resume: bool = False, markers: tuple[str, ...] = (
     except OSError as e:
         raise UsageError(f"--out {out} is not writable ({e.strerror})") from None
     return out
+
+
+class StopFlag:
+    """SIGINT handling for long loops: the first Ctrl-C asks the loop to stop at a safe point (it
+    saves what it has), a second one interrupts at once."""
+
+    def __init__(self) -> None:
+        self.set = False
+        self._old: Any = None
+
+    def __enter__(self) -> StopFlag:
+        import signal
+
+        self._old = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        import signal
+
+        signal.signal(signal.SIGINT, self._old)
+
+    def _handle(self, signum: int, frame: object) -> None:
+        if self.set:
+            raise KeyboardInterrupt
+        self.set = True
+
+    def __call__(self) -> bool:
+        return self.set

@@ -151,6 +151,8 @@ def race(
                 "success": bool(terrain.success(solution)),
                 "best_return": out["best_return"],
                 "best_candidate": None if out["best_candidate"] is None else out["best_candidate"].tolist(),
+                # On rugged terrain a best-so-far can enter the disk and later leave it for a better local optimum.
+                "best_success": out["best_candidate"] is not None and bool(terrain.success(out["best_candidate"])),
                 "first_hit": out["first_hit"],
             })
             if progress is not None:

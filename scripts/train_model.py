@@ -53,7 +53,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--out", required=True, type=Path, help="run folder: latest.pt, metrics.jsonl")
     p.add_argument("--steps", required=True, type=positive_int, help="total updates to reach")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
-    p.add_argument("--preset", choices=PRESET_NAMES, default=None, help="model and batch sizes (default cpu; tiny for smoke runs)")
+    p.add_argument(
+        "--preset", choices=PRESET_NAMES, default=None, help="model and batch sizes (default cpu; tiny for smoke runs)"
+    )
     p.add_argument("--seed", type=nonnegative_int, default=None, help="seed (default 0)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where to train (default cpu)")
     p.add_argument("--eval-every", type=positive_int, default=500, help="steps between validations (default 500)")
@@ -62,6 +64,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument("--val-fraction", type=fraction, default=0.1, help="episodes held out, last ones (default 0.1)")
     p.add_argument("--val-batches", type=positive_int, default=4, help="fixed validation batches (default 4)")
+    p.add_argument(
+        "--threads", type=nonnegative_int, default=0, help="torch intra-op threads (default 0: torch's choice)"
+    )
     return p.parse_args(argv)
 
 
@@ -174,6 +179,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.device == "cuda" and not torch.cuda.is_available():
         raise UsageError("--device cuda: no CUDA device is available here; use --device cpu")
     device = torch.device(args.device)
+    if args.threads:
+        torch.set_num_threads(args.threads)  # small recurrent nets on shared cores: 1 often beats contending
     spec = ModelSpec.from_meta(store.meta)
     ckpt = out / "latest.pt"
     payload = None

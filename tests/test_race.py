@@ -112,3 +112,18 @@ def test_run_budget_counts_the_first_hit_of_the_best_so_far(race_module) -> None
     assert out["first_hit"] == 5 and out["best_return"] == 3.0
     out = race_module.run_budget(Scripted((1,), low=-10, high=10), lambda c: c[:, 0], 8, lambda c, r: r >= 5.0)
     assert out["first_hit"] is None and math.isfinite(out["best_return"])
+
+
+def test_race_callback_sees_every_told_batch(race_module) -> None:  # noqa: ANN001
+    from world_model.terrains import TERRAINS
+
+    calls = []
+    result = race_module.race(TERRAINS["bowl"], ["cem", "nelder-mead"], seeds=2, budget=120,
+                              callback=lambda *a: calls.append(a))
+    for name in ("cem", "nelder-mead"):
+        for seed in (0, 1):
+            mine = [c for c in calls if c[1] == name and c[2] == seed]
+            (run,) = [r for r in result["runs"] if r["optimizer"] == name and r["seed"] == seed]
+            assert [c[3] for c in mine] == list(range(run["iterations"]))
+            assert sum(c[4].shape[0] for c in mine) == run["evaluations"]
+            assert all(c[0] == "bowl" and c[5].shape == c[4].shape[:1] and isinstance(c[6], dict) for c in mine)

@@ -40,6 +40,15 @@ def collect(root: Path, task: str, episodes: int, env_steps: int) -> EpisodeStor
     return store
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_thread() -> object:
+    """Tiny models on a shared 2-core machine: one intra-op thread is many times faster than two contending."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="module")
 def store(tmp_path_factory: pytest.TempPathFactory) -> EpisodeStore:
     """6 random episodes of 200 env steps (25 decisions each); the last one is held out."""

@@ -26,8 +26,10 @@ class DiagonalGaussian(Optimizer):
     and ``alpha`` (smoothing: new = α·old + (1 − α)·fit).
     """
 
-    #: Whether shift() re-initializes std (iCEM, TD-MPC2's MPPI) instead of shifting it (CEM).
-    reset_std_on_shift: ClassVar[bool] = False
+    #: Whether shift() re-initializes std instead of shifting it. True for all three: a shifted,
+    #: converged std (min_std 0) stalls a warm-started MPC (LQR toy: cost 123 vs optimum 12.1;
+    #: 12.15 with the std re-initialized), as iCEM and TD-MPC2 found too.
+    reset_std_on_shift: ClassVar[bool] = True
 
     def _check_options(self) -> None:
         super()._check_options()

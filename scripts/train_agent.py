@@ -1,0 +1,296 @@
+"""The online PlaNet loop: learn a world model while planning through it on a real dm-control task.
+
+    python scripts/train_agent.py --task cartpole-swingup --env-steps 100000 --out runs/agent
+
+S random seed episodes; then repeat {C model updates; one episode collected with the planner plus
+N(0, noise²) action noise, appended to OUT/data/} until N env steps, with an evaluation episode
+without noise every E env steps. OUT/curve.csv (env_steps, episodes, train_return, eval_return,
+loss, val_reward_mse_openloop, wall_s) and OUT/curve.png follow every episode; OUT/latest.pt
+after every C updates.
+
+What is on disk decides where a run stands: the episodes in OUT/data (env steps, episodes) and
+the checkpoint's update count. Train episode j follows (j + 1)·C updates, so ``--resume`` after a
+kill anywhere redoes at most the unfinished episode or the updates since the last checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import _cli  # first: sets MUJOCO_GL and puts the project root on sys.path
+from _cli import ArgumentParser, RunError, StopFlag, UsageError, nonnegative_int, positive_int, run_main
+
+CURVE = "curve.csv"
+COLUMNS = ("env_steps", "episodes", "train_return", "eval_return", "loss", "val_reward_mse_openloop", "wall_s")
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", required=True, help="domain-task, e.g. cartpole-swingup")
+    p.add_argument("--env-steps", required=True, type=positive_int, help="total env steps to reach")
+    p.add_argument("--out", required=True, type=Path, help="run folder")
+    p.add_argument("--preset", choices=("cpu", "planet", "tiny"), default="cpu",
+                   help="model, batch and planner sizes (default cpu)")
+    p.add_argument("--pixels", action="store_true", help="learn from 64x64 frames instead of proprio vectors")
+    p.add_argument("--seed-episodes", type=positive_int, default=5, help="random episodes first (S, default 5)")
+    p.add_argument("--updates-per-episode", type=positive_int, default=100, help="model updates per episode (C)")
+    p.add_argument("--eval-every", type=positive_int, default=5000, help="env steps between evaluations (E)")
+    p.add_argument("--episode-steps", type=positive_int, default=1000, help="env steps per episode (default 1000)")
+    p.add_argument("--optimizer", default="cem", help="planner (default cem)")
+    p.add_argument("--noise", type=float, default=0.3, help="exploration noise std (default 0.3)")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="seed (default 0)")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where to train and plan")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--rerun", choices=("save", "spawn", "off"), default="save", help="recording (default save)")
+    args = p.parse_args(argv)
+    if not (math.isfinite(args.noise) and args.noise >= 0):
+        raise UsageError(f"--noise must be a finite number >= 0, got {args.noise}")
+    return args
+
+
+def read_curve(path: Path) -> list[dict[str, str]]:
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def write_curve(out: Path, rows: list[dict[str, Any]]) -> None:
+    """curve.csv (atomically) and curve.png, returns against env steps."""
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: ("" if row.get(k) in (None, "") else row[k]) for k in COLUMNS})
+    _cli.atomic_write_text(out / CURVE, buf.getvalue())
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    for key, style in (("train_return", "o-"), ("eval_return", "s-")):
+        pts = [(float(r["env_steps"]), float(r[key])) for r in rows if r.get(key) not in (None, "")]
+        if pts:
+            ax.plot(*zip(*pts, strict=True), style, ms=3, label=key.replace("_", " "))
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("return")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    png = io.BytesIO()
+    fig.savefig(png, format="png")
+    plt.close(fig)
+    _cli.atomic_write_bytes(out / "curve.png", png.getvalue())
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    out = _cli.prepare_out(args.out, resume=args.resume, markers=("latest.pt", CURVE, "data"))
+
+    import numpy as np
+    import torch
+    from tqdm import tqdm
+
+    from data.collect import episode_seeds, random_policy, run_episode
+    from data.envs import RenderError, UnknownTaskError, make_env
+    from data.sampler import SequenceSampler
+    from data.store import DatasetError, DatasetMeta, EpisodeStore, MetaMismatchError
+    from planner import make_optimizer
+    from planner.mpc import MPC
+    from planner.presets import PRESETS as PLAN_PRESETS
+    from planner.presets import options_for
+    from world_model.agent import LatentAgent
+    from world_model.checkpoint import (
+        CheckpointError,
+        ModelSpec,
+        build_model,
+        capture_rng,
+        check_spec,
+        read_checkpoint,
+        restore_rng,
+        save_checkpoint,
+    )
+    from world_model.rssm import RSSM
+    from world_model.training import (
+        PRESETS,
+        BlockSeededBatches,
+        NonFiniteLossError,
+        TrainConfig,
+        evaluate,
+        make_adam,
+        observation_stats,
+        train,
+    )
+
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise UsageError("--device cuda: no CUDA device is available here; use --device cpu")
+    device = torch.device(args.device)
+    try:
+        env = make_env(args.task, seed=args.seed, pixels=args.pixels, episode_steps=args.episode_steps)
+    except UnknownTaskError as e:
+        raise UsageError(f"--task: {e}") from None
+    except RenderError as e:
+        raise RunError(str(e)) from None
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    repeat, S, C = env.action_repeat, args.seed_episodes, args.updates_per_episode
+    plan_preset = PLAN_PRESETS[args.preset]
+    try:
+        plan_options = options_for(args.optimizer, plan_preset)
+    except ValueError as e:
+        raise UsageError(f"--optimizer: {e}") from None
+    try:
+        store = EpisodeStore.create_or_open(out / "data", DatasetMeta.from_env(env))
+    except MetaMismatchError as e:
+        raise UsageError(f"--out {out}: {e}") from None
+    except DatasetError as e:
+        raise RunError(str(e)) from None
+    spec = ModelSpec.from_meta(store.meta)
+    ckpt = out / "latest.pt"
+    model_config, config = PRESETS[args.preset]
+
+    def planner_for(index: int, noise: float) -> MPC:
+        """Episode ``index``'s controller, seeded by (seed, index) so a resumed run replays it."""
+        s = episode_seeds(args.seed, index)[1]
+        opt = make_optimizer(args.optimizer, shape=(plan_preset.horizon, *env.action_shape), low=env.action_low,
+                             high=env.action_high, seed=s, device=device, **plan_options)
+        return MPC(opt, warm_start=plan_preset.warm_start, noise_std=noise, seed=s + 1)
+
+    def play(policy: Any, index: int, stop: StopFlag) -> dict[str, np.ndarray]:
+        def act(obs: np.ndarray) -> np.ndarray:
+            if stop():
+                raise KeyboardInterrupt  # abandon the unfinished episode; everything before it is saved
+            return policy(obs)
+
+        return run_episode(env, act, seed=episode_seeds(args.seed, index)[0])
+
+    rows: list[dict[str, Any]] = [dict(r) for r in read_curve(out / CURVE)]
+    wall0 = time.perf_counter()
+    wall_before = float(rows[-1]["wall_s"]) if rows else 0.0
+
+    def wall() -> float:
+        return round(wall_before + time.perf_counter() - wall0, 1)
+
+    with StopFlag() as stop, tqdm(total=args.env_steps, unit="env step", dynamic_ncols=True,
+                                  desc=env.task) as bar:
+        # ---------------------------------------------------------------- seed episodes
+        while store.num_episodes < S:
+            i = store.num_episodes
+            ep = play(random_policy(env, episode_seeds(args.seed, i)[1]), i, stop)
+            store.append(ep)
+        bar.update(store.num_env_steps - bar.n)
+        # Rows follow the dataset: drop rows of episodes a kill lost, add rows of episodes without one.
+        rows = [r for r in rows if int(r["episodes"]) <= store.num_episodes]
+        entries = store.entries()
+        for i in range(len(rows), len(entries)):
+            ep = store.load(entries[i].index)
+            rows.append({"env_steps": sum(e.steps for e in entries[: i + 1]) * repeat, "episodes": i + 1,
+                         "train_return": round(float(ep["reward"].sum()), 2), "wall_s": wall()})
+        write_curve(out, rows)
+
+        # ---------------------------------------------------------------- model
+        if args.resume and ckpt.exists():
+            try:
+                payload = read_checkpoint(ckpt)
+                check_spec(ModelSpec(**payload["spec"]), ckpt, spec.task, spec.obs_shape)
+            except (CheckpointError, TypeError, KeyError) as e:
+                raise RunError(f"cannot resume from {ckpt}: {e}") from None
+            if payload["extra"].get("preset") != args.preset:
+                raise UsageError(f"--preset {args.preset} differs from the run in {out} "
+                                 f"({payload['extra'].get('preset')}); resume with the same preset")
+            model, model_config, _ = build_model(payload, ckpt)
+            config = TrainConfig(**payload["train_config"])
+            model.to(device)
+            adam = make_adam(model, config)
+            adam.load_state_dict(payload["optimizer"])
+            generator = torch.Generator(device=device)
+            restore_rng(payload["rng"], {"train": generator})
+            step = int(payload["step"])
+            last = dict(payload["extra"].get("last", {}))
+            del payload
+        else:
+            torch.manual_seed(args.seed)
+            model = RSSM.from_config(model_config, spec.obs_kind, spec.obs_shape, spec.action_dim)
+            if spec.obs_kind == "proprio":
+                mean, std = observation_stats([store.load(i)["obs"] for i in store.indices()[:S]])
+                model.set_normalization(torch.from_numpy(mean), torch.from_numpy(std))
+            model.to(device)
+            adam = make_adam(model, config)
+            generator = torch.Generator(device=device)
+            generator.manual_seed(args.seed)
+            step, last = 0, {}
+        reward_const = float(np.mean([store.load(i)["reward"][1:].mean() for i in store.indices()[:S]]))
+        sampler = SequenceSampler(store, config.batch, config.length, seed=args.seed)
+
+        def save(s: int, skipped: int = 0) -> None:
+            save_checkpoint(ckpt, model, model_config, spec, step=s, train_config=config, optimizer=adam,
+                            rng=capture_rng({"train": generator}),
+                            extra={"preset": args.preset, "seed": args.seed, "last": last})
+
+        def postfix() -> None:
+            r = rows[-1]
+            bar.set_postfix(ep=r["episodes"], ret=f"{float(r['train_return']):.0f}",
+                            eval=next((f"{float(x['eval_return']):.0f}" for x in reversed(rows)
+                                       if x.get("eval_return") not in (None, "")), "-"),
+                            loss=f"{last.get('loss', float('nan')):.2f}", upd=step)
+
+        # ---------------------------------------------------------------- the loop
+        while store.num_env_steps < args.env_steps:
+            j = store.num_episodes - S  # the next train episode
+            if step < (j + 1) * C:
+                if step == j * C and j > 0:  # the newest episode is not trained on yet: a held-out check
+                    newest = store.indices()[-1]
+                    held = SequenceSampler(store, config.batch, config.length, seed=args.seed + j,
+                                           episodes=[newest])
+                    last.update({k: v for k, v in evaluate(model, [held.sample()], reward_const, config).items()
+                                 if k == "val_reward_mse_openloop"})
+                model.train()
+                try:
+                    result = train(model, adam, BlockSeededBatches(sampler, args.seed, C, start=step), config,
+                                   steps=(j + 1) * C, start_step=step, generator=generator, should_stop=stop)
+                except NonFiniteLossError as e:
+                    raise RunError(f"{e}; stopped, kept the last good checkpoint {ckpt}") from None
+                step = result.step
+                last.update(loss=float(result.last.get("loss", float("nan"))))
+                save(step)
+                if result.stopped:
+                    raise KeyboardInterrupt
+                continue
+            model.eval()
+            index = store.num_episodes
+            episode = play(LatentAgent(model, planner_for(index, args.noise), seed=index), index, stop)
+            store.append(episode)
+            row: dict[str, Any] = {"env_steps": store.num_env_steps, "episodes": store.num_episodes,
+                                   "train_return": round(float(episode["reward"].sum()), 2),
+                                   "loss": round(last.get("loss", float("nan")), 4),
+                                   "val_reward_mse_openloop": (round(last["val_reward_mse_openloop"], 5)
+                                                               if "val_reward_mse_openloop" in last else None)}
+            before = store.num_env_steps - (len(episode["reward"]) - 1) * repeat
+            if store.num_env_steps // args.eval_every > before // args.eval_every or \
+                    store.num_env_steps >= args.env_steps:
+                eval_index = 1_000_000 + index  # evaluation episodes have seeds of their own
+                ev = play(LatentAgent(model, planner_for(eval_index, 0.0), seed=eval_index), eval_index, stop)
+                row["eval_return"] = round(float(ev["reward"].sum()), 2)
+                bar.write(f"env step {store.num_env_steps}: eval return {row['eval_return']:.1f}")
+            row["wall_s"] = wall()
+            rows.append(row)
+            write_curve(out, rows)
+            bar.update(store.num_env_steps - bar.n)
+            postfix()
+    evals = [(r["env_steps"], r["eval_return"]) for r in rows if r.get("eval_return") not in (None, "")]
+    final = f"last eval return {float(evals[-1][1]):.1f} at {evals[-1][0]} env steps" if evals else "no evaluation"
+    print(f"{env.task}: {store.num_env_steps} env steps, {store.num_episodes} episodes, {step} updates, "
+          f"{final}, {wall():.0f} s -> {out / CURVE}")
+    return 0
+
+
+if __name__ == "__main__":
+    run_main(main)
