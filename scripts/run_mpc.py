@@ -21,7 +21,7 @@ from typing import Any
 import _cli  # first: sets MUJOCO_GL and puts the project root on sys.path
 from _cli import ArgumentParser, RunError, UsageError, nonnegative_int, positive_int, run_main
 
-PRESET_NAMES = ("planet", "cpu")
+PRESET_NAMES = ("planet", "cpu", "tiny")
 RESULTS = "results.json"
 
 

@@ -93,7 +93,8 @@ def write_curve(out: Path, rows: list[dict[str, Any]]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    out = _cli.prepare_out(args.out, resume=args.resume, markers=("latest.pt", CURVE, "data"))
+    if args.out.exists() and not args.out.is_dir():
+        raise UsageError(f"--out {args.out} exists and is not a folder")
 
     import numpy as np
     import torch
@@ -147,6 +148,12 @@ def main(argv: list[str] | None = None) -> int:
         plan_options = options_for(args.optimizer, plan_preset)
     except ValueError as e:
         raise UsageError(f"--optimizer: {e}") from None
+    model_config, config = PRESETS[args.preset]
+    if env.max_decisions + 1 < config.length:
+        raise UsageError(f"--episode-steps {args.episode_steps} gives {env.max_decisions} decisions per episode; "
+                         f"preset {args.preset} trains on sequences of {config.length} rows, so give at least "
+                         f"{(config.length - 1) * repeat}")
+    out = _cli.prepare_out(args.out, resume=args.resume, markers=("latest.pt", CURVE, "data"))
     try:
         store = EpisodeStore.create_or_open(out / "data", DatasetMeta.from_env(env))
     except MetaMismatchError as e:
@@ -155,7 +162,6 @@ def main(argv: list[str] | None = None) -> int:
         raise RunError(str(e)) from None
     spec = ModelSpec.from_meta(store.meta)
     ckpt = out / "latest.pt"
-    model_config, config = PRESETS[args.preset]
 
     def planner_for(index: int, noise: float) -> MPC:
         """Episode ``index``'s controller, seeded by (seed, index) so a resumed run replays it."""
@@ -187,15 +193,6 @@ def main(argv: list[str] | None = None) -> int:
             ep = play(random_policy(env, episode_seeds(args.seed, i)[1]), i, stop)
             store.append(ep)
         bar.update(store.num_env_steps - bar.n)
-        # Rows follow the dataset: drop rows of episodes a kill lost, add rows of episodes without one.
-        rows = [r for r in rows if int(r["episodes"]) <= store.num_episodes]
-        entries = store.entries()
-        for i in range(len(rows), len(entries)):
-            ep = store.load(entries[i].index)
-            rows.append({"env_steps": sum(e.steps for e in entries[: i + 1]) * repeat, "episodes": i + 1,
-                         "train_return": round(float(ep["reward"].sum()), 2), "wall_s": wall()})
-        write_curve(out, rows)
-
         # ---------------------------------------------------------------- model
         if args.resume and ckpt.exists():
             try:
@@ -236,11 +233,42 @@ def main(argv: list[str] | None = None) -> int:
                             extra={"preset": args.preset, "seed": args.seed, "last": last})
 
         def postfix() -> None:
+            if not rows:
+                return
             r = rows[-1]
             bar.set_postfix(ep=r["episodes"], ret=f"{float(r['train_return']):.0f}",
                             eval=next((f"{float(x['eval_return']):.0f}" for x in reversed(rows)
                                        if x.get("eval_return") not in (None, "")), "-"),
                             loss=f"{last.get('loss', float('nan')):.2f}", upd=step)
+
+        def record(pos: int, episode: dict[str, np.ndarray]) -> None:
+            """Add the curve row of the episode at dataset position ``pos`` (with its evaluation, if due)."""
+            entries = store.entries()
+            env_steps = sum(e.steps for e in entries[: pos + 1]) * repeat
+            row: dict[str, Any] = {"env_steps": env_steps, "episodes": pos + 1,
+                                   "train_return": round(float(episode["reward"].sum()), 2)}
+            if pos >= S:  # a planned episode: the model as trained before it
+                row["loss"] = round(last.get("loss", float("nan")), 4)
+                if "val_reward_mse_openloop" in last:
+                    row["val_reward_mse_openloop"] = round(last["val_reward_mse_openloop"], 5)
+                before = env_steps - entries[pos].steps * repeat
+                if env_steps // args.eval_every > before // args.eval_every or env_steps >= args.env_steps:
+                    model.eval()
+                    eval_index = 1_000_000 + pos  # evaluation episodes have seeds of their own
+                    ev = play(LatentAgent(model, planner_for(eval_index, 0.0), seed=eval_index), eval_index, stop)
+                    row["eval_return"] = round(float(ev["reward"].sum()), 2)
+                    bar.write(f"env step {env_steps}: eval return {row['eval_return']:.1f}")
+            row["wall_s"] = wall()
+            rows.append(row)
+            write_curve(out, rows)
+            bar.update(store.num_env_steps - bar.n)
+            postfix()
+
+        # Rows follow the dataset: drop rows of episodes a kill lost, add those of episodes without one
+        # (only the newest can lack its row, and the checkpoint still holds the model that played it).
+        rows[:] = [r for r in rows if int(r["episodes"]) <= store.num_episodes]
+        for pos in range(len(rows), store.num_episodes):
+            record(pos, store.load(store.entries()[pos].index))
 
         # ---------------------------------------------------------------- the loop
         while store.num_env_steps < args.env_steps:
@@ -268,23 +296,7 @@ def main(argv: list[str] | None = None) -> int:
             index = store.num_episodes
             episode = play(LatentAgent(model, planner_for(index, args.noise), seed=index), index, stop)
             store.append(episode)
-            row: dict[str, Any] = {"env_steps": store.num_env_steps, "episodes": store.num_episodes,
-                                   "train_return": round(float(episode["reward"].sum()), 2),
-                                   "loss": round(last.get("loss", float("nan")), 4),
-                                   "val_reward_mse_openloop": (round(last["val_reward_mse_openloop"], 5)
-                                                               if "val_reward_mse_openloop" in last else None)}
-            before = store.num_env_steps - (len(episode["reward"]) - 1) * repeat
-            if store.num_env_steps // args.eval_every > before // args.eval_every or \
-                    store.num_env_steps >= args.env_steps:
-                eval_index = 1_000_000 + index  # evaluation episodes have seeds of their own
-                ev = play(LatentAgent(model, planner_for(eval_index, 0.0), seed=eval_index), eval_index, stop)
-                row["eval_return"] = round(float(ev["reward"].sum()), 2)
-                bar.write(f"env step {store.num_env_steps}: eval return {row['eval_return']:.1f}")
-            row["wall_s"] = wall()
-            rows.append(row)
-            write_curve(out, rows)
-            bar.update(store.num_env_steps - bar.n)
-            postfix()
+            record(index, episode)
     evals = [(r["env_steps"], r["eval_return"]) for r in rows if r.get("eval_return") not in (None, "")]
     final = f"last eval return {float(evals[-1][1]):.1f} at {evals[-1][0]} env steps" if evals else "no evaluation"
     print(f"{env.task}: {store.num_env_steps} env steps, {store.num_episodes} episodes, {step} updates, "

@@ -65,7 +65,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--val-fraction", type=fraction, default=0.1, help="episodes held out, last ones (default 0.1)")
     p.add_argument("--val-batches", type=positive_int, default=4, help="fixed validation batches (default 4)")
     p.add_argument(
-        "--threads", type=nonnegative_int, default=0, help="torch intra-op threads (default 0: torch's choice)"
+        "--threads",
+        type=nonnegative_int,
+        default=1,
+        help="torch intra-op threads (default 1: on shared CPU cores two contending threads made these small "
+        "recurrent updates 3-20x slower; 0: torch's choice)",
     )
     return p.parse_args(argv)
 
@@ -147,6 +151,16 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     store = open_store(args.data)
     out = prepare_out(args.out, resume=args.resume, markers=("latest.pt", METRICS))
+    from data.store import DatasetError
+
+    try:
+        return train_model(args, store, out)
+    except DatasetError as e:  # an episode that is corrupt inside, found when it is first read
+        raise RunError(str(e)) from None
+
+
+def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
+    """Everything after the arguments and folders are checked."""
 
     import numpy as np
     import torch
@@ -212,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
         optimizer = make_adam(model, config)
         generator = torch.Generator(device=device)
         generator.manual_seed(seed)
-        start, skipped, block = 0, 0, args.checkpoint_every
+        start, skipped, block, val_count = 0, 0, args.checkpoint_every, args.val_batches
         truncate_metrics(out / METRICS, 0)
     else:
         extra = payload["extra"]
@@ -234,6 +248,7 @@ def main(argv: list[str] | None = None) -> int:
         generator = torch.Generator(device=device)
         restore_rng(payload["rng"], {"train": generator})
         start, skipped, block, reward_const = payload["step"], extra["skipped"], extra["block"], extra["reward_const"]
+        val_count = extra["val_batches"]  # the run's own validation set, whatever --val-batches says now
         truncate_metrics(out / METRICS, start)
         del payload
 
@@ -245,11 +260,12 @@ def main(argv: list[str] | None = None) -> int:
         val_sampler = SequenceSampler(store, config.batch, config.length, seed=seed + 1, episodes=val_idx)
     except ValueError as e:
         raise UsageError(f"--data {args.data}: {e}") from None
-    val_batches = [val_sampler.sample() for _ in range(args.val_batches)]
+    val_batches = [val_sampler.sample() for _ in range(val_count)]
     batches = BlockSeededBatches(sampler, seed, block, start=start)
     extra = {
         "preset": preset, "seed": seed, "device": args.device, "block": block, "reward_const": reward_const,
-        "train_episodes": list(train_idx), "val_episodes": list(val_idx), "data": str(args.data),
+        "train_episodes": list(train_idx), "val_episodes": list(val_idx), "val_batches": val_count,
+        "data": str(args.data),
     }  # fmt: skip
     saved = {"step": start if ckpt.exists() else None}
 

@@ -2,6 +2,54 @@
 
 import os
 
+import pytest
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 if os.environ["MUJOCO_GL"] == "egl":
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def run_script(name: str, *args: object, timeout: float = 300, env: dict[str, str] | None = None
+               ) -> subprocess.CompletedProcess:
+    """``python scripts/NAME.py ARGS`` from the project root, output captured."""
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / f"{name}.py"), *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT)
+
+
+def one_line_error(run: subprocess.CompletedProcess, code: int, script: str | None = None) -> str:
+    """The single stderr line of a run that failed with ``code`` and no traceback."""
+    assert run.returncode == code, (run.returncode, run.stderr[-2000:])
+    assert "Traceback" not in run.stderr, run.stderr
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1, run.stderr
+    if script is not None:
+        assert lines[0].startswith(f"{script}.py: error: "), lines[0]
+    return lines[0]
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """4 random cartpole-swingup episodes of 40 env steps (5 decisions each), collected by the script."""
+    data = tmp_path_factory.mktemp("tiny") / "data"
+    r = run_script("collect_data", "--task", "cartpole-swingup", "--episodes", 4, "--episode-steps", 40,
+                   "--out", data)
+    assert r.returncode == 0, r.stderr
+    return data
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tiny_dataset: Path) -> Path:
+    """A tiny RSSM trained 30 steps on ``tiny_dataset`` by train_model.py: its OUT folder."""
+    out = tiny_dataset.parent / "model"
+    r = run_script("train_model", "--data", tiny_dataset, "--out", out, "--steps", 30, "--preset", "tiny",
+                   "--rerun", "off")
+    if r.returncode != 0 and "unrecognized arguments: --rerun" in r.stderr:  # before train_model logs to rerun
+        r = run_script("train_model", "--data", tiny_dataset, "--out", out, "--steps", 30, "--preset", "tiny")
+    assert r.returncode == 0, r.stderr[-2000:]
+    return out

@@ -1,4 +1,4 @@
-"""The RSSM's shapes and equivalences on real dm-control data (proprio and rendered pixels), and the latent evaluator."""
+"""RSSM shapes and equivalences on real dm-control data (proprio and rendered pixels); the latent evaluator."""
 
 from __future__ import annotations
 

@@ -175,3 +175,23 @@ def test_latent_evaluator_drives_cem(trained: tuple, store: EpisodeStore) -> Non
     plan_return = scored.evaluate(result.solution[None])[0]
     assert plan_return > scored.evaluate(random_plans).mean() + 1.0, (plan_return, scored.evaluate(random_plans).mean())
     assert result.history[-1]["best_so_far"] >= result.history[0]["best"]
+
+
+def test_pixel_elbo_trains_on_rendered_frames(tmp_path: Path) -> None:
+    """The conv path end to end on real 64×64 renders: finite loss parts, an update, lower loss on the batch."""
+    env = make_env("cartpole-swingup", pixels=True, episode_steps=96)  # 12 decisions, 13 frames
+    store = EpisodeStore.create_or_open(tmp_path / "pixels", DatasetMeta.from_env(env))
+    store.append(run_episode(env, random_policy(env, 0), seed=0))
+    spec = ModelSpec.from_meta(store.meta)
+    torch.manual_seed(0)
+    model = RSSM.from_config(RSSMConfig(deter=16, stoch=4, hidden=16, layers=1, depth=4), spec.obs_kind,
+                             spec.obs_shape, spec.action_dim)  # fmt: skip
+    config = TrainConfig(batch=2, length=10, openloop_horizon=4)
+    batch = SequenceSampler(store, 2, 10).sample()
+    assert batch["pixels"].shape == (2, 10, 64, 64, 3) and batch["pixels"].dtype == torch.uint8
+    opt = make_adam(model, config)
+    before = evaluate(model, [batch], 0.0, config)
+    result = train(model, opt, iter([batch] * 15), config, steps=15, generator=torch.Generator().manual_seed(0))
+    assert all(math.isfinite(v) for v in result.last.values()) and result.skipped == 0
+    after = evaluate(model, [batch], 0.0, config)
+    assert after["val_obs_mse"] < before["val_obs_mse"], (before, after)

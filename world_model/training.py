@@ -10,8 +10,10 @@ Presets (``PRESETS[name] -> (RSSMConfig, TrainConfig)``):
 
 * ``planet`` — PlaNet's: GRU 200, stochastic 30, hidden 200, batch 50 × length 50, Adam lr 1e-3,
   eps 1e-4, clip 1000, free nats 3, reward loss × 10.
-* ``cpu`` (default) — the same model sizes and optimizer, batch 16 × length 32: a real PlaNet-sized
-  model whose updates are ~5× cheaper, which trains on two CPU cores in minutes.
+* ``cpu`` (default) — the same model sizes (GRU 200, stochastic 30, hidden 2×200) and optimizer, batch
+  16 × length 32 (512 steps per update instead of 2500). Measured on the shared 2-core machine with one
+  torch thread, proprio cartpole: 11.5 updates/s (``planet``: 4.8 updates/s), so 5000 updates take
+  about 7 minutes.
 * ``tiny`` — GRU 32, stochastic 8, hidden 32 (one layer), conv depth 4, batch 8 × length 20: tests and
   smoke runs only.
 """

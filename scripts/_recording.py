@@ -1,0 +1,652 @@
+"""Rerun recordings of runs: the one module in the project that imports rerun.
+
+Scripts call ``add_rerun_args(parser)`` and ``open_recording(...)``; with ``--rerun off`` they get a
+``Recorder`` whose methods do nothing and rerun is never imported (the import happens inside
+``RerunRecorder``). A recording has three timelines on its planning data:
+
+* ``decision`` — agent steps (cumulative over the run's episodes),
+* ``env_step`` — environment steps (decisions × action repeat), the one to compare runs by,
+* ``plan_iter`` — optimizer iterations counted over the whole run (it never restarts),
+
+plus ``model_step`` for training, and ``race_iter`` / ``evaluations`` for the race. Every planning
+entity carries all three planning timelines, so each view works whichever one the time panel shows.
+
+Entities: ``env/camera|action|reward|return``; ``plan/returns`` (best / elite mean / mean per
+iteration), ``plan/first/<stat>`` (the first planned action's distribution per iteration),
+``plan/state/<scalar>``, ``plan/candidates`` and ``plan/elites`` (sorted returns),
+``plan/horizon/<stat>`` (the distribution over the horizon); ``imagined/rewards`` (predicted reward
+per horizon step of the top candidates), ``imagined/executed_reward``, ``imagined/frames``;
+``train/<metric>``; ``race/<terrain>/map/...`` and ``race/<terrain>/best/<optimizer>``.
+
+Subsampling: scalars every decision and iteration; camera frames, candidate bar charts, horizon
+plots and imagined rollouts every ``every``-th decision (``heavy(decision)``).
+
+Horizon plots are 2-D spatial views, whose y axis points down: values are drawn negated so that up
+means larger, x spans the horizon from 0 to 2 and imagined rewards are scaled to the range printed
+on the plot.
+
+The .rrd is streamed as it is written (the viewer can follow it live), so it is not written to a
+temp file and renamed; ``close()`` (or Ctrl-C, or SIGTERM, which this module turns into SystemExit
+while a recording is open) writes the footer. After SIGKILL the file keeps everything up to the
+last flush (at most ~0.2 s lost) but has no footer: the viewer still opens it, and
+``rerun rrd optimize IN.rrd -o OUT.rrd`` rewrites it with one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+import signal
+import threading
+import uuid
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from _cli import RunError, positive_int
+
+MODES = ("save", "spawn", "off")
+LAYOUTS = ("mpc", "train", "agent", "race")
+RECORDING = "recording.rrd"
+#: Camera frames and full imagined/candidate detail every 10th decision: with PlaNet's N=1000,
+#: I=10 that is ~0.1% of plan time and ~10 MB per 1000 decisions (see BENCHMARKS.md).
+DEFAULT_EVERY = 10
+#: Imagined rollouts drawn per heavy decision (the best candidates of the last iteration).
+DEFAULT_TOP = 16
+
+#: ``callback(iteration, candidates, returns, state)`` as ``planner.optimize`` and ``planner.mpc.MPC`` call it.
+PlanCallback = Callable[[int, Any, Any, Mapping[str, Any]], None]
+#: ``callback(terrain, optimizer, seed, iteration, candidates, returns, state)`` as scripts/race.py calls it.
+RaceCallback = Callable[[str, str, int, int, Any, Any, Mapping[str, Any]], None]
+
+_PALETTE = [
+    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+    (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207),
+]  # fmt: skip
+_WIDTH = 2.0  # horizon plots span x in [0, 2]
+
+
+def add_rerun_args(parser: argparse.ArgumentParser, default: str = "save") -> None:
+    """Add ``--rerun save|spawn|off``, ``--rerun-every K`` and ``--rerun-top M`` to ``parser``."""
+    g = parser.add_argument_group("recording (rerun)")
+    g.add_argument("--rerun", choices=MODES, default=default,
+                   help=f"save OUT/{RECORDING}, stream to a spawned viewer, or record nothing (default {default})")
+    g.add_argument("--rerun-every", type=positive_int, default=DEFAULT_EVERY, metavar="K",
+                   help="camera frames, candidate returns and imagined rollouts every K-th decision; "
+                        f"scalars always (default {DEFAULT_EVERY})")
+    g.add_argument("--rerun-top", type=positive_int, default=DEFAULT_TOP, metavar="M",
+                   help=f"imagined rollouts drawn for the M best candidates (default {DEFAULT_TOP})")  # fmt: skip
+
+
+def recording_from_args(args: argparse.Namespace, out: Path, app: str, layout: str = "mpc") -> Recorder:
+    """``open_recording`` with the options ``add_rerun_args`` parsed."""
+    return open_recording(args.rerun, out, app, layout, every=args.rerun_every, top=args.rerun_top)
+
+
+def open_recording(
+    mode: str,
+    out: Path | None,
+    app: str,
+    layout: str = "mpc",
+    *,
+    every: int = DEFAULT_EVERY,
+    top: int = DEFAULT_TOP,
+    recording_id: str | None = None,
+) -> Recorder:
+    """A recorder for one run: ``save`` streams to ``out/recording.rrd`` (``recording-2.rrd``, ... if
+    taken, so a resumed run never clobbers one), ``spawn`` streams to a new viewer, ``off`` records
+    nothing and never imports rerun. ``layout`` picks the default blueprint (one of ``LAYOUTS``).
+    """
+    if mode not in MODES:
+        raise ValueError(f"rerun mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
+    if every < 1 or top < 1:
+        raise ValueError(f"every and top must be >= 1, got every={every}, top={top}")
+    if mode == "off":
+        return Recorder(every, top)
+    path = None
+    if mode == "save":
+        if out is None:
+            raise ValueError("--rerun save needs an output folder")
+        Path(out).mkdir(parents=True, exist_ok=True)
+        path = free_path(Path(out))
+    return RerunRecorder(app, layout, path, every, top, recording_id or str(uuid.uuid4()))
+
+
+def free_path(out: Path) -> Path:
+    """``out/recording.rrd``, or the first free ``out/recording-<n>.rrd``."""
+    path, n = out / RECORDING, 2
+    while path.exists():
+        path, n = out / f"recording-{n}.rrd", n + 1
+    return path
+
+
+class Recorder:
+    """Records nothing (``--rerun off``); ``RerunRecorder`` does the logging with the same methods.
+
+    Every ``log_*`` takes plain numbers, numpy arrays or torch tensors (any device).
+    """
+
+    enabled = False
+
+    def __init__(self, every: int = DEFAULT_EVERY, top: int = DEFAULT_TOP) -> None:
+        self.every = int(every)
+        self.top = int(top)
+        self.path: Path | None = None
+
+    def heavy(self, decision: int) -> bool:
+        """Whether ``decision`` gets full detail (frames, bar charts, imagined rollouts); never when off."""
+        return False
+
+    def plan_callback(self, decision: int, env_step: int, elites: int | None = None) -> PlanCallback | None:
+        """The per-iteration callback for this decision's search (None when off: no overhead at all).
+
+        ``elites`` is the optimizer's K (default: the best 10%). With several environments planned
+        together (candidates ``[E, N, H, A]``) environment 0 is logged.
+        """
+        return None
+
+    def top_candidates(self) -> Any | None:
+        """The best ``top`` candidates ``[M, *shape]`` of the last iteration, if that decision was heavy."""
+        return None
+
+    def log_env(self, decision: int, env_step: int, *, action: Any = None, reward: float | None = None,
+                episode_return: float | None = None, frame: Any = None) -> None:
+        """The real step: executed ``action [A]``, ``reward``, running ``episode_return``; ``frame`` (an
+        image ``[h, w, 3]``/``[3, h, w]`` or a callable returning one, called only on heavy decisions)."""
+
+    def log_predicted(self, decision: int, env_step: int, reward: float) -> None:
+        """The executed plan's predicted reward for this decision, drawn beside the real one."""
+
+    def log_imagined(self, decision: int, env_step: int, rollout: Any, executed: Any = None) -> None:
+        """A ``planner.Rollout`` of candidates (rewards ``[M, H]``; states as frames for pixel models);
+        ``executed``: the executed plan's ``Rollout`` (``[1, H]``), highlighted. Heavy decisions only."""
+
+    def log_train(self, step: int, metrics: Mapping[str, float], env_step: int | None = None) -> None:
+        """Training metrics (``loss``, ``val/...``) at model update ``step``."""
+
+    def log_eval(self, env_step: int, episode_return: float, name: str = "eval_return") -> None:
+        """An evaluation (or collected) episode's return against environment steps."""
+
+    def log_terrain(self, name: str, image: Any, low: float, high: float,
+                    optimum: tuple[float, float] | None = None) -> None:
+        """A race terrain: ``image[i, j] = f(x=axis[j], y=axis[i])`` on ``linspace(low, high)`` (row 0 = low)."""
+
+    def race_callback(self, seeds: int = 1) -> RaceCallback | None:
+        """scripts/race.py's callback: populations as points on their terrain (seeds below ``seeds``)."""
+        return None
+
+    def log_text(self, text: str) -> None:
+        """A line in the recording's log."""
+
+    def flush(self) -> None:
+        """Push everything logged so far to the file or viewer."""
+
+    def close(self) -> None:
+        """Flush and finish the recording (writes the .rrd footer)."""
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class RerunRecorder(Recorder):
+    """Logs to one ``rr.RecordingStream`` (per run, so tests and several runs per process stay apart)."""
+
+    enabled = True
+
+    def __init__(self, app: str, layout: str, path: Path | None, every: int, top: int, recording_id: str) -> None:
+        super().__init__(every, top)
+        import rerun as rr  # the only place rerun is imported
+
+        self._rr = rr
+        self.layout = layout
+        self.path = path
+        self.recording_id = recording_id
+        self._rec = rr.RecordingStream(app, recording_id=recording_id)
+        self._plan_iter = 0
+        self._styled: set[str] = set()
+        self._groups: set[str] = set()  # optional views seen so far (the blueprint grows with them)
+        self._metrics: list[str] = []
+        self._terrains: dict[str, tuple[float, float, int]] = {}
+        self._colors: dict[str, tuple[int, int, int]] = {}
+        self._race: dict[tuple[str, str, int], list[float]] = {}
+        self._top: Any = None
+        self._closed = False
+        self._old_term: Any = None
+        try:
+            if path is not None:
+                self._rec.save(path, default_blueprint=self._blueprint())
+            else:
+                self._rec.spawn(default_blueprint=self._blueprint())
+        except Exception as e:  # rerun's errors (no viewer binary, unwritable file) become one line
+            raise RunError(f"--rerun {'save' if path else 'spawn'}: {e}; try --rerun off") from None
+        self._catch_sigterm()
+
+    # ------------------------------------------------------------------ planning
+    def heavy(self, decision: int) -> bool:
+        return decision % self.every == 0
+
+    def plan_callback(self, decision: int, env_step: int, elites: int | None = None) -> PlanCallback | None:
+        heavy = self.heavy(decision)
+
+        def callback(iteration: int, candidates: Any, returns: Any, state: Mapping[str, Any]) -> None:
+            self._on_iteration(decision, env_step, heavy, elites, candidates, returns, state)
+
+        return callback
+
+    def top_candidates(self) -> Any | None:
+        return self._top
+
+    def _on_iteration(self, decision: int, env_step: int, heavy: bool, elites: int | None,
+                      candidates: Any, returns: Any, state: Mapping[str, Any]) -> None:
+        rr, rec = self._rr, self._rec
+        it = self._plan_iter
+        self._plan_iter += 1
+        self._at(decision=decision, env_step=env_step, plan_iter=it)
+        r = _np(returns)
+        if r.ndim == 2:  # [E, N]: several environments planned together; show environment 0
+            r, candidates = r[0], candidates[0]
+            state = {k: v[0] for k, v in state.items()}
+        shape = tuple(candidates.shape[1:])
+        finite = np.sort(r[np.isfinite(r)])[::-1]
+        if finite.size:
+            k = elites or max(1, math.ceil(0.1 * finite.size))
+            self._style("plan/returns", ["best", "elite mean", "mean"])
+            rec.log("plan/returns", rr.Scalars([finite[0], finite[:k].mean(), finite.mean()]))
+        stats, scalars = _summaries(state, shape)
+        for name, value in scalars.items():
+            rec.log(f"plan/state/{name}", rr.Scalars([value]))
+        for name, value in stats.items():
+            if len(shape) == 2:  # (H, A): the first action is what gets executed
+                self._style(f"plan/first/{name}", [f"a{j}" for j in range(shape[1])])
+                rec.log(f"plan/first/{name}", rr.Scalars(value[0]))
+            elif value.size <= 16:
+                self._style(f"plan/params/{name}", [f"θ{j}" for j in range(value.size)])
+                rec.log(f"plan/params/{name}", rr.Scalars(value.reshape(-1)))
+        if not heavy:
+            self._top = None
+            return
+        if finite.size:
+            rec.log("plan/candidates", rr.BarChart(finite.astype(np.float32)))
+            rec.log("plan/elites", rr.BarChart(finite[:k].astype(np.float32)))
+        if len(shape) == 2:
+            self._log_horizon(stats, shape)
+        else:
+            for name, value in stats.items():
+                rec.log(f"plan/params/{name}/bars", rr.BarChart(value.reshape(-1).astype(np.float32)))
+        order = np.argsort(-np.where(np.isfinite(r), r, -np.inf), kind="stable")[: self.top]
+        self._top = candidates[order.copy()]
+
+    def _log_horizon(self, stats: dict[str, np.ndarray], shape: tuple[int, ...]) -> None:
+        """Each statistic ``[H, A]`` as one strip per action dimension; mean ± std as a band."""
+        rr, rec = self._rr, self._rec
+        h, a = shape
+        x = np.linspace(0.0, _WIDTH, h) if h > 1 else np.zeros(1)
+        colors = [_PALETTE[j % len(_PALETTE)] for j in range(a)]
+        if "plan/horizon" not in self._styled:
+            self._styled.add("plan/horizon")
+            lines = [[[0, -1], [_WIDTH, -1], [_WIDTH, 1], [0, 1], [0, -1]], [[0, 0], [_WIDTH, 0]]]
+            rec.log("plan/horizon/frame", rr.LineStrips2D(lines, colors=[(90, 90, 90)], radii=-0.5), static=True)
+            rec.log("plan/horizon/frame/labels", rr.Points2D(
+                [[0, -1], [0, 1], [_WIDTH, 1]], labels=["+1", "-1", f"step {h - 1}"], radii=-1.0,
+                colors=[(150, 150, 150)], show_labels=True), static=True)  # fmt: skip
+        done: set[str] = set()
+        for name, value in stats.items():
+            if name in done:
+                continue
+            strips = np.stack([np.stack([x, -value[:, j]], -1) for j in range(a)])
+            labels = [f"{name} a{j}" for j in range(a)]
+            rec.log(f"plan/horizon/{name}", rr.LineStrips2D(strips, colors=colors, radii=-1.5, labels=labels))
+            spread = _spread_of(name, stats)
+            if spread is not None:
+                done.add(spread)
+                sd = stats[spread]
+                band = np.concatenate([np.stack([x, -(value[:, j] + s * sd[:, j])], -1)[None]
+                                       for j in range(a) for s in (1.0, -1.0)])  # fmt: skip
+                rec.log(f"plan/horizon/{name}_band", rr.LineStrips2D(
+                    band, colors=[(*c, 140) for c in colors for _ in (0, 1)], radii=-0.75))
+
+    # ------------------------------------------------------------------ the real environment
+    def log_env(self, decision: int, env_step: int, *, action: Any = None, reward: float | None = None,
+                episode_return: float | None = None, frame: Any = None) -> None:
+        rr, rec = self._rr, self._rec
+        self._at_decision(decision, env_step)
+        if action is not None:
+            act = _np(action).reshape(-1)
+            self._style("env/action", [f"a{j}" for j in range(act.size)])
+            rec.log("env/action", rr.Scalars(act))
+        if reward is not None:
+            self._style("env/reward", ["real"], [(44, 160, 44)])
+            rec.log("env/reward", rr.Scalars([float(reward)]))
+        if episode_return is not None:
+            rec.log("env/return", rr.Scalars([float(episode_return)]))
+        if frame is not None and self.heavy(decision):
+            image = frame() if callable(frame) else frame
+            rec.log("env/camera", rr.Image(_image(_np(image))))
+
+    def log_predicted(self, decision: int, env_step: int, reward: float) -> None:
+        self._at_decision(decision, env_step)
+        self._style("imagined/executed_reward", ["predicted"], [(255, 127, 14)])
+        self._rec.log("imagined/executed_reward", self._rr.Scalars([float(reward)]))
+
+    def log_imagined(self, decision: int, env_step: int, rollout: Any, executed: Any = None) -> None:
+        if not self.heavy(decision) or rollout is None or rollout.rewards is None:
+            return
+        rr, rec = self._rr, self._rec
+        self._at_decision(decision, env_step)
+        rewards, returns = _np(rollout.rewards), _np(rollout.returns)
+        if rewards.ndim == 3:  # [E, M, H]
+            rewards, returns = rewards[0], returns[0]
+        order = np.argsort(-np.where(np.isfinite(returns), returns, -np.inf), kind="stable")[: self.top]
+        rewards = rewards[order]
+        ex = None if executed is None or executed.rewards is None else _np(executed.rewards).reshape(-1)
+        both = rewards if ex is None else np.concatenate([rewards.reshape(-1), ex])
+        both = both[np.isfinite(both)]
+        lo, hi = (float(both.min()), float(both.max())) if both.size else (0.0, 1.0)
+        lo, hi = min(lo, 0.0), hi if hi > min(lo, 0.0) else min(lo, 0.0) + 1.0
+        h = rewards.shape[1]
+        x = np.linspace(0.0, _WIDTH, h) if h > 1 else np.zeros(1)
+
+        def strip(values: np.ndarray) -> np.ndarray:
+            return np.stack([x, -(np.nan_to_num(values, nan=lo) - lo) / (hi - lo)], -1)
+
+        m = len(order)
+        shade = np.linspace(1.0, 0.25, m) if m > 1 else np.ones(1)
+        colors = [(int(68 + 185 * s), int(1 + 230 * s), int(84 + 40 * s)) for s in shade]  # best brightest
+        rec.log("imagined/rewards", rr.LineStrips2D(np.stack([strip(v) for v in rewards]), colors=colors,
+                                                    radii=-1.0))
+        rec.log("imagined/rewards/scale", rr.Points2D(
+            [[0, 0], [0, -1], [_WIDTH, 0]], labels=[f"{lo:.3g}", f"{hi:.3g}", f"step {h - 1}"],
+            radii=-1.0, colors=[(150, 150, 150)], show_labels=True))  # fmt: skip
+        if ex is not None:
+            rec.log("imagined/rewards/executed", rr.LineStrips2D([strip(ex)], colors=[(255, 255, 255)], radii=-2.0,
+                                                                 labels=["executed plan"]))
+        frames = None if executed is None else _frames(executed.states)
+        if frames is None:
+            states = rollout.states
+            if states is not None and tuple(states.shape)[0] == returns.shape[0]:
+                frames = _frames(states[int(order[0])][None])
+        if frames is not None:
+            self._groups.add("frames")
+            self._relayout()
+            rec.log("imagined/frames", rr.Image(frames))
+
+    # ------------------------------------------------------------------ training
+    def log_train(self, step: int, metrics: Mapping[str, float], env_step: int | None = None) -> None:
+        rr, rec = self._rr, self._rec
+        self._at(model_step=step, env_step=env_step)
+        new = False
+        for key, value in metrics.items():
+            value = float(value)
+            if not math.isfinite(value):  # a plot cannot show it; metrics.jsonl keeps it
+                continue
+            name = _entity(key)
+            if name not in self._metrics:
+                self._metrics.append(name)
+                new = True
+            rec.log(f"train/{name}", rr.Scalars([value]))
+        if new:
+            self._relayout()
+
+    def log_eval(self, env_step: int, episode_return: float, name: str = "eval_return") -> None:
+        self._at(env_step=env_step)
+        name = _entity(name)
+        if name not in self._metrics:
+            self._metrics.append(name)
+            self._relayout()
+        self._rec.log(f"train/{name}", self._rr.Scalars([float(episode_return)]))
+
+    # ------------------------------------------------------------------ race
+    def log_terrain(self, name: str, image: Any, low: float, high: float,
+                    optimum: tuple[float, float] | None = None) -> None:
+        rr, rec = self._rr, self._rec
+        values = _np(image).astype(np.float64)
+        if values.ndim != 2 or values.shape[0] != values.shape[1] or values.shape[0] < 2:
+            raise ValueError(f"terrain image must be [R, R] with R >= 2, got {list(values.shape)}")
+        name = _entity(name)
+        self._terrains[name] = (float(low), float(high), values.shape[0])
+        rec.log(f"race/{name}/map/terrain", rr.Image(_colormap(values[::-1])), static=True)
+        if optimum is not None:
+            rec.log(f"race/{name}/map/optimum", rr.Points2D(self._to_pixels(name, np.asarray([optimum])),
+                    colors=[(255, 255, 255)], radii=-4.0, labels=["optimum"]), static=True)  # fmt: skip
+        self._relayout()
+
+    def race_callback(self, seeds: int = 1) -> RaceCallback | None:
+        def callback(terrain: str, optimizer: str, seed: int, iteration: int, candidates: Any, returns: Any,
+                     state: Mapping[str, Any]) -> None:
+            if seed < seeds:
+                self._on_race(_entity(terrain), _entity(optimizer), seed, iteration, candidates, returns)
+
+        return callback
+
+    def _on_race(self, terrain: str, optimizer: str, seed: int, iteration: int, candidates: Any, returns: Any) -> None:
+        rr, rec = self._rr, self._rec
+        key = (terrain, optimizer, seed)
+        r = _np(returns).reshape(-1)
+        finite = r[np.isfinite(r)]
+        counts = self._race.setdefault(key, [0.0, -math.inf])
+        counts[0] += r.size
+        counts[1] = max(counts[1], float(finite.max()) if finite.size else -math.inf)
+        self._at(race_iter=iteration, evaluations=int(counts[0]))
+        color = self._colors.setdefault(optimizer, _PALETTE[len(self._colors) % len(_PALETTE)])
+        suffix = "" if seed == 0 else f"/seed{seed}"
+        points = _np(candidates).reshape(r.size, -1)[:, :2]
+        rec.log(f"race/{terrain}/map/{optimizer}{suffix}", rr.Points2D(self._to_pixels(terrain, points),
+                                                                      colors=[color], radii=-2.5))
+        if math.isfinite(counts[1]):
+            self._style(f"race/{terrain}/best/{optimizer}{suffix}", [f"{optimizer}{suffix}"], [color])
+            rec.log(f"race/{terrain}/best/{optimizer}{suffix}", rr.Scalars([counts[1]]))
+
+    def _to_pixels(self, terrain: str, points: np.ndarray) -> np.ndarray:
+        """Terrain coordinates ``[N, 2]`` to image pixels (y flipped so it points up), as ``log_terrain`` drew it."""
+        if terrain not in self._terrains:
+            return points
+        low, high, res = self._terrains[terrain]
+        scale = (res - 1) / (high - low)
+        return np.stack([(points[:, 0] - low) * scale + 0.5, (high - points[:, 1]) * scale + 0.5], -1)
+
+    # ------------------------------------------------------------------ plumbing
+    def log_text(self, text: str) -> None:
+        self._rec.log("log", self._rr.TextLog(str(text)))
+
+    def flush(self) -> None:
+        self._rec.flush()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._rec.flush()
+        self._rec.disconnect()  # finishes the file: writes the footer
+        if self._old_term is not None:
+            signal.signal(signal.SIGTERM, self._old_term)
+            self._old_term = None
+
+    def _at(self, **timelines: int | None) -> None:
+        self._rec.reset_time()
+        for name, value in timelines.items():
+            if value is not None:
+                self._rec.set_time(name, sequence=int(value))
+
+    def _at_decision(self, decision: int, env_step: int) -> None:
+        """Decision and env step, and the last plan iteration so far, so plan_iter views show it too."""
+        self._at(decision=decision, env_step=env_step, plan_iter=self._plan_iter - 1 if self._plan_iter else None)
+
+    def _style(self, entity: str, names: list[str], colors: list[tuple[int, int, int]] | None = None) -> None:
+        if entity not in self._styled:
+            self._styled.add(entity)
+            self._rec.log(entity, self._rr.SeriesLines(names=names, colors=colors), static=True)
+
+    def _catch_sigterm(self) -> None:
+        """SIGTERM -> SystemExit, so ``finally`` blocks and rerun's exit hook write the footer."""
+        if self.path is None or threading.current_thread() is not threading.main_thread():
+            return
+        if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+            self._old_term = signal.signal(signal.SIGTERM, _terminate)
+
+    def _relayout(self) -> None:
+        """Resend the blueprint when a view it depends on appears (new metric, terrain, frames)."""
+        key = (frozenset(self._groups), tuple(self._metrics), tuple(self._terrains))
+        if key != getattr(self, "_layout_key", None):
+            self._layout_key = key
+            self._rec.send_blueprint(self._blueprint(), make_active=True, make_default=True)
+
+    def _blueprint(self) -> Any:
+        import rerun.blueprint as rrb
+
+        if self.layout == "race":
+            return _race_blueprint(rrb, list(self._terrains))
+        if self.layout == "train":
+            return rrb.Blueprint(_train_view(rrb, self._metrics), _time_panel(rrb, "model_step"),
+                                 rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"))
+        mpc = _mpc_view(rrb, "frames" in self._groups)
+        if self.layout == "agent":
+            return rrb.Blueprint(rrb.Tabs(mpc, _train_view(rrb, self._metrics)), _time_panel(rrb, "env_step"),
+                                 rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"))
+        return rrb.Blueprint(mpc, _time_panel(rrb, "decision"), rrb.BlueprintPanel(state="collapsed"),
+                             rrb.SelectionPanel(state="collapsed"))
+
+
+def _terminate(signum: int, frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
+# ---------------------------------------------------------------------- blueprints
+def _time_panel(rrb: Any, timeline: str) -> Any:
+    """A slim time panel on ``timeline`` that follows the newest data (the end of a finished run)."""
+    return rrb.TimePanel(timeline=timeline, play_state="paused", state="collapsed")
+
+
+def _mpc_view(rrb: Any, frames: bool) -> Any:
+    """Camera, imagined rollouts and the distribution over the horizon on top; returns over time below."""
+    top = [
+        rrb.Spatial2DView(origin="env/camera", name="camera"),
+        rrb.Spatial2DView(origin="imagined/rewards", name="imagined reward per step: top candidates (up = more)"),
+        rrb.Spatial2DView(origin="plan/horizon", name="planned actions over the horizon: mean ± std"),
+    ]
+    if frames:
+        top.append(rrb.Spatial2DView(origin="imagined/frames", name="imagined frames: best candidate"))
+    bottom = [
+        rrb.TimeSeriesView(origin="env/return", name="episode return"),
+        rrb.TimeSeriesView(contents=["env/reward", "imagined/executed_reward"], name="reward: real vs predicted"),
+        rrb.TimeSeriesView(origin="plan/returns", name="imagined returns per iteration"),
+        rrb.BarChartView(origin="plan/candidates", name="candidate returns, sorted"),
+    ]
+    middle = [
+        rrb.TimeSeriesView(origin="plan/first", name="first planned action: distribution per iteration"),
+        rrb.TimeSeriesView(origin="env/action", name="executed action"),
+    ]
+    return rrb.Vertical(rrb.Horizontal(*top), rrb.Horizontal(*bottom), rrb.Horizontal(*middle),
+                        row_shares=[3, 2, 2], name="planning")
+
+
+def _train_view(rrb: Any, metrics: list[str]) -> Any:
+    views = [rrb.TimeSeriesView(origin=f"train/{m}", name=m) for m in metrics]
+    return rrb.Grid(*views, name="training") if views else rrb.Grid(rrb.TimeSeriesView(origin="train"),
+                                                                    name="training")
+
+
+def _race_blueprint(rrb: Any, terrains: list[str]) -> Any:
+    columns = [rrb.Vertical(rrb.Spatial2DView(origin=f"race/{t}/map", name=f"{t}: populations"),
+                            rrb.TimeSeriesView(origin=f"race/{t}/best", name=f"{t}: best so far"),
+                            row_shares=[3, 2]) for t in terrains]  # fmt: skip
+    body = rrb.Horizontal(*columns) if columns else rrb.Spatial2DView(origin="race")
+    return rrb.Blueprint(body, _time_panel(rrb, "evaluations"), rrb.BlueprintPanel(state="collapsed"),
+                         rrb.SelectionPanel(state="collapsed"))
+
+
+# ---------------------------------------------------------------------- conversions
+def _np(x: Any) -> np.ndarray:
+    """A numpy array from a tensor (any device or dtype), array or number."""
+    if hasattr(x, "detach"):
+        x = x.detach()
+        x = (x.float() if x.is_floating_point() else x).cpu().numpy()
+    return np.asarray(x)
+
+
+def _summaries(state: Mapping[str, Any], shape: tuple[int, ...]) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """Split an optimizer state into statistics of one candidate's shape and scalars.
+
+    ``[*shape]`` entries (mean, std, incumbent, ...) are kept as they are; populations ``[P, *shape]``
+    (GA's population, Nelder-Mead's simplex, iCEM's elites) become ``<name>_mean`` and ``<name>_std``;
+    one-element entries (step sizes, temperatures) are scalars; anything else (covariances, returns) is left out.
+    """
+    stats: dict[str, np.ndarray] = {}
+    scalars: dict[str, float] = {}
+    for key, value in state.items():
+        a = _np(value)
+        name = _entity(key)
+        if a.shape == shape and a.size > 1:
+            stats[name] = a.astype(np.float64)
+        elif a.ndim == len(shape) + 1 and a.shape[1:] == shape and a.shape[0] > 1:
+            a = a.astype(np.float64)
+            ok = np.isfinite(a).reshape(a.shape[0], -1).all(1)
+            if ok.any():
+                stats[f"{name}_mean"] = a[ok].mean(0)
+                stats[f"{name}_std"] = a[ok].std(0)
+        elif a.size == 1 and np.issubdtype(a.dtype, np.number):
+            scalars[name] = float(a.reshape(-1)[0])
+    return stats, scalars
+
+
+def _spread_of(name: str, stats: Mapping[str, np.ndarray]) -> str | None:
+    """The statistic that measures ``name``'s spread (``mean`` -> ``std``/``sigma``), if logged."""
+    if name.endswith("_mean") and f"{name[:-5]}_std" in stats:
+        return f"{name[:-5]}_std"
+    if name in ("mean", "mu", "loc"):
+        return next((s for s in ("std", "sigma", "scale") if s in stats), None)
+    return None
+
+
+def _image(a: np.ndarray) -> np.ndarray:
+    """An image as uint8 ``[h, w]``/``[h, w, 3|4]``: channel-first moved last; floats in [0, 1] (or
+    PlaNet's centred [-0.5, 0.5]) scaled to 0..255."""
+    if a.ndim == 3 and a.shape[0] in (1, 3, 4) and a.shape[-1] not in (1, 3, 4):
+        a = np.moveaxis(a, 0, -1)
+    if a.ndim == 3 and a.shape[-1] == 1:
+        a = a[..., 0]
+    if a.dtype != np.uint8:
+        a = a.astype(np.float32)
+        if a.size and np.nanmin(a) < 0:
+            a = a + 0.5
+        a = np.clip(np.nan_to_num(a) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    return a
+
+
+def _frames(states: Any) -> np.ndarray | None:
+    """``[1, H, ...]`` imagined observations as one image of the H frames side by side, if they are images."""
+    if states is None:
+        return None
+    a = _np(states)
+    colour = a.ndim == 5  # [1, H, C, h, w] or [1, H, h, w, C]
+    grey = a.ndim == 4 and a.shape[-1] > 4  # [1, H, h, w]
+    if not (colour or grey) or a.shape[0] != 1:
+        return None
+    a = a[0]
+    frames = [_image(f) for f in a]
+    if frames[0].ndim not in (2, 3) or min(frames[0].shape[:2]) < 8:
+        return None
+    return np.concatenate(frames, axis=1)
+
+
+def _colormap(values: np.ndarray) -> np.ndarray:
+    """``[R, R]`` values to a viridis-like RGB image ``[R, R, 3]`` (uint8), low dark blue to high yellow."""
+    anchors = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], np.float64)
+    finite = values[np.isfinite(values)]
+    lo, hi = (finite.min(), finite.max()) if finite.size else (0.0, 1.0)
+    t = np.clip((np.nan_to_num(values, nan=lo) - lo) / (hi - lo if hi > lo else 1.0), 0, 1) * (len(anchors) - 1)
+    i = np.minimum(t.astype(int), len(anchors) - 2)
+    f = (t - i)[..., None]
+    return (anchors[i] * (1 - f) + anchors[i + 1] * f + 0.5).astype(np.uint8)
+
+
+def _entity(name: str) -> str:
+    """A name safe as (part of) an entity path: letters, digits, ``_-.`` and ``/`` between parts."""
+    parts = [re.sub(r"[^A-Za-z0-9_.\-]+", "_", p).strip("_") or "_" for p in str(name).split("/") if p]
+    return "/".join(parts) or "_"

@@ -1,0 +1,74 @@
+"""scripts/run_mpc.py end to end: the simulator and a tiny trained model, results.json, refusals."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+from conftest import one_line_error, run_script
+
+KEYS = {"task", "optimizer", "settings", "model", "seed", "returns", "mean", "stderr", "env_steps", "decisions",
+        "ms_per_decision"}
+
+
+def test_sim_end_to_end(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    r = run_script("run_mpc", "--task", "cartpole-swingup", "--model", "sim", "--optimizer", "cem", "--preset",
+                   "tiny", "--episodes", 3, "--episode-steps", 48, "--rerun", "off", "--out", out)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads((out / "results.json").read_text())
+    assert set(res) >= KEYS
+    assert res["task"] == "cartpole-swingup" and res["model"] == "sim" and res["optimizer"] == "cem"
+    assert len(res["returns"]) == 3 and res["decisions"] == 3 * 6 and res["env_steps"] == 3 * 48
+    m = len(res["returns"])
+    mean = sum(res["returns"]) / m
+    sd = math.sqrt(sum((x - mean) ** 2 for x in res["returns"]) / (m - 1))
+    assert res["mean"] == pytest.approx(mean) and res["stderr"] == pytest.approx(sd / math.sqrt(m))
+    s = res["settings"]
+    assert (s["horizon"], s["population"], s["elites"], s["iterations"]) == (6, 20, 4, 2)
+    assert "return" in r.stdout and str(out / "results.json") in r.stdout
+    # The same run again refuses to overwrite it.
+    again = run_script("run_mpc", "--task", "cartpole-swingup", "--model", "sim", "--preset", "tiny",
+                       "--episodes", 1, "--episode-steps", 16, "--rerun", "off", "--out", out)
+    assert "already holds a run" in one_line_error(again, 2, "run_mpc")
+
+
+def test_sim_plans_better_than_random(tmp_path: Path) -> None:
+    """Planning through the true simulator swings the pole far beyond random actions (~0-20 in 200 steps)."""
+    out = tmp_path / "run"
+    r = run_script("run_mpc", "--task", "cartpole-swingup", "--model", "sim", "--preset", "cpu", "--population",
+                   50, "--elites", 5, "--episodes", 1, "--episode-steps", 200, "--rerun", "off", "--out", out)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads((out / "results.json").read_text())["mean"] > 60
+
+
+def test_trained_model_end_to_end(tiny_model: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    r = run_script("run_mpc", "--model", tiny_model, "--optimizer", "icem", "--preset", "tiny", "--episodes", 1,
+                   "--episode-steps", 40, "--rerun", "off", "--out", out, "--particles", 2)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads((out / "results.json").read_text())
+    assert res["task"] == "cartpole-swingup" and res["decisions"] == 5 and res["stderr"] is None
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--optimizer", "cemm"], "unknown 'cemm'"),
+        (["--optimizer", "nelder-mead", "--population", "10"], "does not use --population"),
+        (["--elites", "50", "--population", "10"], "elites (50) must not exceed population (10)"),
+        (["--horizon", "0"], "positive integer"),
+        (["--task", "cartpole-swingupp"], "closest: cartpole-swingup"),
+        (["--episodes", "-1"], "positive integer"),
+        (["--model", "/nonexistent/model"], "no such folder"),
+        (["--noise", "nan"], "--noise"),
+    ],
+)
+def test_usage_errors(tmp_path: Path, args: list[str], needle: str) -> None:
+    # argparse keeps the last value of a repeated flag, so ``args`` override the defaults before them.
+    r = run_script("run_mpc", "--task", "cartpole-swingup", "--model", "sim", "--preset", "tiny",
+                   "--episode-steps", 16, "--rerun", "off", "--out", tmp_path / "o", *args, timeout=120)
+    assert needle in one_line_error(r, 2, "run_mpc")
+    assert not (tmp_path / "o" / "results.json").exists()

@@ -1,0 +1,89 @@
+"""scripts/train_agent.py: the online loop end to end on short episodes, its curve, and resume after a kill."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from conftest import ROOT, one_line_error, run_script
+
+from data.store import EpisodeStore
+
+ARGS = ["--task", "cartpole-swingup", "--episode-steps", 160, "--seed-episodes", 2, "--updates-per-episode", 8,
+        "--eval-every", 480, "--preset", "tiny", "--rerun", "off"]
+
+
+def curve(out: Path) -> list[dict[str, str]]:
+    with open(out / "curve.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_online_loop_end_to_end(tmp_path: Path) -> None:
+    out = tmp_path / "agent"
+    r = run_script("train_agent", *ARGS, "--env-steps", 800, "--out", out)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = curve(out)
+    assert [int(x["env_steps"]) for x in rows] == [160, 320, 480, 640, 800]
+    assert [int(x["episodes"]) for x in rows] == [1, 2, 3, 4, 5]
+    assert [x["eval_return"] != "" for x in rows] == [False, False, True, False, True]  # at 480 and at the end
+    assert all(x["loss"] == "" for x in rows[:2]) and all(x["loss"] != "" for x in rows[2:])
+    assert list(rows[0]) == ["env_steps", "episodes", "train_return", "eval_return", "loss",
+                             "val_reward_mse_openloop", "wall_s"]
+    assert (out / "curve.png").stat().st_size > 1000 and (out / "latest.pt").exists()
+    assert EpisodeStore.open(out / "data").num_episodes == 5
+    # Without --resume the run is not overwritten; with it and nothing left to do, it just reports.
+    assert "already holds a run" in one_line_error(run_script("train_agent", *ARGS, "--env-steps", 800, "--out", out),
+                                                   2, "train_agent")
+    again = run_script("train_agent", *ARGS, "--env-steps", 800, "--out", out, "--resume")
+    assert again.returncode == 0 and len(curve(out)) == 5
+
+
+def test_resume_after_kill_matches_uninterrupted(tmp_path: Path) -> None:
+    """SIGKILL mid-run, resume: the dataset and curve equal an uninterrupted run's (same seed)."""
+    whole = tmp_path / "whole"
+    assert run_script("train_agent", *ARGS, "--env-steps", 800, "--out", whole).returncode == 0
+
+    out = tmp_path / "killed"
+    cmd = [sys.executable, str(ROOT / "scripts" / "train_agent.py"), *map(str, ARGS), "--env-steps", "800",
+           "--out", str(out)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (out / "latest.pt").exists():  # killed after the first updates
+        time.sleep(0.05)
+    time.sleep(0.3)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    partial = EpisodeStore.open(out / "data").num_episodes
+    assert partial < 5
+    r = run_script("train_agent", *ARGS, "--env-steps", 800, "--out", out, "--resume")
+    assert r.returncode == 0, r.stderr[-2000:]
+    a, b = EpisodeStore.open(whole / "data"), EpisodeStore.open(out / "data")
+    assert a.indices() == b.indices()
+    for i in a.indices():
+        ea, eb = a.load(i), b.load(i)
+        assert all((ea[k] == eb[k]).all() for k in ea), f"episode {i} differs after resume"
+    strip = [{k: v for k, v in row.items() if k != "wall_s"} for row in curve(whole)]
+    assert strip == [{k: v for k, v in row.items() if k != "wall_s"} for row in curve(out)]
+
+
+def test_sigint_exits_cleanly(tmp_path: Path) -> None:
+    out = tmp_path / "agent"
+    cmd = [sys.executable, str(ROOT / "scripts" / "train_agent.py"), *map(str, ARGS), "--env-steps", "8000",
+           "--out", str(out)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (out / "latest.pt").exists():
+        time.sleep(0.05)
+    t0 = time.time()
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert time.time() - t0 < 15 and "Traceback" not in err
+    n = EpisodeStore.open(out / "data").num_episodes
+    assert run_script("train_agent", *ARGS, "--env-steps", 960, "--out", out, "--resume").returncode == 0
+    assert EpisodeStore.open(out / "data").num_episodes == 6 >= n
