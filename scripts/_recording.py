@@ -12,8 +12,9 @@ plus ``model_step`` for training, and ``race_iter`` / ``evaluations`` for the ra
 entity carries all three planning timelines, so each view works whichever one the time panel shows.
 
 Entities: ``env/camera|action|reward|return``; ``plan/returns`` (best / elite mean / mean per
-iteration), ``plan/first/<stat>`` (the first planned action's distribution per iteration),
-``plan/state/<scalar>``, ``plan/candidates`` and ``plan/elites`` (sorted returns),
+iteration), ``plan/first`` (the first planned action's distribution per iteration),
+``plan/state/<scalar>``, ``plan/candidates`` and ``plan/elites`` (sorted returns, at most 128 bars),
+``plan/params`` (policy parameters' distribution, for flat candidates),
 ``plan/horizon/<stat>`` (the distribution over the horizon); ``imagined/rewards`` (predicted reward
 per horizon step of the top candidates), ``imagined/executed_reward``, ``imagined/frames``;
 ``train/<metric>``; ``race/<terrain>/map/...`` and ``race/<terrain>/best/<optimizer>``.
@@ -35,17 +36,25 @@ last flush (at most ~0.2 s lost) but has no footer: the viewer still opens it, a
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import math
+import os
 import re
+import shutil
 import signal
+import socket
+import subprocess
+import sys
+import tempfile
 import threading
+import time
 import uuid
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _cli import RunError, positive_int
+from _cli import RunError, atomic_write_bytes, positive_int
 
 MODES = ("save", "spawn", "off")
 LAYOUTS = ("mpc", "train", "agent", "race")
@@ -66,6 +75,8 @@ _PALETTE = [
     (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207),
 ]  # fmt: skip
 _WIDTH = 2.0  # horizon plots span x in [0, 2]
+_BARS = 128  # sorted returns are drawn as at most this many bars (evenly spaced ranks, best and worst kept)
+_COVARIANCE = re.compile(r"(c|cov|covariance|.*_cov|.*_covariance)", re.IGNORECASE)
 
 
 def add_rerun_args(parser: argparse.ArgumentParser, default: str = "save") -> None:
@@ -254,34 +265,34 @@ class RerunRecorder(Recorder):
             r, candidates = r[0], candidates[0]
             state = {k: v[0] for k, v in state.items()}
         shape = tuple(candidates.shape[1:])
-        finite = np.sort(r[np.isfinite(r)])[::-1]
+        ok = np.isfinite(r)
+        order = np.argsort(-np.where(ok, r, -np.inf), kind="stable")  # best first, non-finite last
+        finite = r[order[: int(ok.sum())]].astype(np.float64)
+        k = min(elites or max(1, math.ceil(0.1 * finite.size)), max(finite.size, 1))
         if finite.size:
-            k = elites or max(1, math.ceil(0.1 * finite.size))
             self._style("plan/returns", ["best", "elite mean", "mean"])
             rec.log("plan/returns", rr.Scalars([finite[0], finite[:k].mean(), finite.mean()]))
         stats, scalars = _summaries(state, shape)
         for name, value in scalars.items():
             rec.log(f"plan/state/{name}", rr.Scalars([value]))
-        for name, value in stats.items():
-            if len(shape) == 2:  # (H, A): the first action is what gets executed
-                self._style(f"plan/first/{name}", [f"a{j}" for j in range(shape[1])])
-                rec.log(f"plan/first/{name}", rr.Scalars(value[0]))
-            elif value.size <= 16:
-                self._style(f"plan/params/{name}", [f"θ{j}" for j in range(value.size)])
-                rec.log(f"plan/params/{name}", rr.Scalars(value.reshape(-1)))
+        if stats and len(shape) == 2:  # (H, A): the first action is what gets executed
+            self._style("plan/first", [f"{name} a{j}" for name in stats for j in range(shape[1])])
+            rec.log("plan/first", rr.Scalars(np.concatenate([v[0] for v in stats.values()])))
+        elif stats and sum(v.size for v in stats.values()) <= 32:  # a few parameters: plot each
+            self._style("plan/params", [f"{name} θ{j}" for name, v in stats.items() for j in range(v.size)])
+            rec.log("plan/params", rr.Scalars(np.concatenate([v.reshape(-1) for v in stats.values()])))
         if not heavy:
             self._top = None
             return
         if finite.size:
-            rec.log("plan/candidates", rr.BarChart(finite.astype(np.float32)))
-            rec.log("plan/elites", rr.BarChart(finite[:k].astype(np.float32)))
+            rec.log("plan/candidates", rr.BarChart(_thin(finite, _BARS)))
+            rec.log("plan/elites", rr.BarChart(_thin(finite[:k], _BARS)))
         if len(shape) == 2:
             self._log_horizon(stats, shape)
         else:
             for name, value in stats.items():
-                rec.log(f"plan/params/{name}/bars", rr.BarChart(value.reshape(-1).astype(np.float32)))
-        order = np.argsort(-np.where(np.isfinite(r), r, -np.inf), kind="stable")[: self.top]
-        self._top = candidates[order.copy()]
+                rec.log(f"plan/params/{name}", rr.BarChart(value.reshape(-1).astype(np.float32)))
+        self._top = candidates[order[: self.top].copy()]
 
     def _log_horizon(self, stats: dict[str, np.ndarray], shape: tuple[int, ...]) -> None:
         """Each statistic ``[H, A]`` as one strip per action dimension; mean ± std as a band."""
@@ -520,7 +531,7 @@ def _terminate(signum: int, frame: object) -> None:
 # ---------------------------------------------------------------------- blueprints
 def _time_panel(rrb: Any, timeline: str) -> Any:
     """A slim time panel on ``timeline`` that follows the newest data (the end of a finished run)."""
-    return rrb.TimePanel(timeline=timeline, play_state="paused", state="collapsed")
+    return rrb.TimePanel(timeline=timeline, play_state="following", state="collapsed")
 
 
 def _mpc_view(rrb: Any, frames: bool) -> Any:
@@ -561,6 +572,98 @@ def _race_blueprint(rrb: Any, terrains: list[str]) -> Any:
                          rrb.SelectionPanel(state="collapsed"))
 
 
+# ---------------------------------------------------------------------- viewing
+def viewer_binary() -> str:
+    """The native ``rerun`` viewer the SDK's wheel ships (the binary itself, else the ``rerun`` shim)."""
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is not None and spec.origin is not None:
+        binary = Path(spec.origin).parent / ("rerun.exe" if sys.platform.startswith("win") else "rerun")
+        if binary.is_file():
+            return str(binary)
+    shim = Path(sys.executable).parent / "rerun"
+    found = str(shim) if shim.is_file() else shutil.which("rerun")
+    if found is None:
+        raise RunError("the rerun viewer was not found; install rerun-sdk (it ships the `rerun` command)")
+    return found
+
+
+def render_screenshot(recording: Path, png: Path, size: str = "1280x720", timeout: float = 180.0) -> Path:
+    """Render ``recording`` in rerun's native viewer running headless into ``png`` (written atomically).
+
+    Needs a Vulkan driver; Mesa's software one (Debian ``mesa-vulkan-drivers``) is enough. Unlike
+    ``rerun --screenshot-to``, which may shoot before the data has loaded, this drives the viewer over
+    its control API: open the file, wait until nothing is loading, follow the newest data, then shoot.
+    """
+    from rerun.experimental import ViewerClient
+
+    deadline = time.monotonic() + timeout
+    with socket.socket() as s:  # a free loopback port for this viewer alone
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with tempfile.TemporaryDirectory(prefix="rerun-shot-") as tmp:
+        env = {**os.environ, "RERUN_APP_ONLY": "true"}  # no analytics opt-in prompt
+        env.setdefault("WGPU_BACKEND", "vulkan")
+        env.setdefault("RUST_LOG", "error")  # warnings would show as toasts in the picture
+        env.setdefault("XDG_RUNTIME_DIR", tmp)
+        log = Path(tmp) / "viewer.log"
+        cmd = [viewer_binary(), "--headless", "--hide-welcome-screen", "--bind", "127.0.0.1", "--port", str(port),
+               "--window-size", size]  # fmt: skip
+        with log.open("wb") as sink:
+            proc = subprocess.Popen(cmd, env=env, stdout=sink, stderr=sink, cwd=tmp, start_new_session=True)
+        try:
+            client = _connect(ViewerClient, port, proc, deadline, log)
+            client.open(str(Path(recording).resolve()))
+            while client.get_state().loading:
+                _check_alive(proc, deadline, log, "loading the recording")
+                time.sleep(0.2)
+            client.set_time(play_state="following")  # the end of a finished run, the live edge of a running one
+            time.sleep(1.0)  # let the views fetch their chunks and paint
+            data = client.take_screenshot()
+        finally:
+            _stop(proc)
+    if not data:
+        raise RunError("the headless viewer returned an empty screenshot")
+    png = Path(png)
+    png.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(png, data)
+    return png
+
+
+def _connect(client_type: Any, port: int, proc: subprocess.Popen, deadline: float, log: Path) -> Any:
+    """A client of the viewer on ``port`` once it answers."""
+    while True:
+        _check_alive(proc, deadline, log, "starting")
+        try:
+            client = client_type.connect(f"rerun+http://127.0.0.1:{port}/proxy")
+            client.get_state()
+            return client
+        except Exception:  # not listening yet
+            time.sleep(0.3)
+
+
+def _check_alive(proc: subprocess.Popen, deadline: float, log: Path, doing: str) -> None:
+    if proc.poll() is not None:
+        lines = [x for x in log.read_text(errors="replace").splitlines() if x.strip()]
+        why = lines[-1].strip() if lines else f"exit status {proc.returncode}"
+        raise RunError(f"the headless viewer stopped while {doing}: {why}")
+    if time.monotonic() > deadline:
+        raise RunError(f"the headless viewer timed out while {doing}")
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    """End the viewer this module started: its own process group (a shim and its child), nothing else."""
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        if proc.poll() is not None:
+            return
+        try:
+            os.killpg(proc.pid, sig)
+            proc.wait(10)
+        except ProcessLookupError:
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
 # ---------------------------------------------------------------------- conversions
 def _np(x: Any) -> np.ndarray:
     """A numpy array from a tensor (any device or dtype), array or number."""
@@ -575,13 +678,16 @@ def _summaries(state: Mapping[str, Any], shape: tuple[int, ...]) -> tuple[dict[s
 
     ``[*shape]`` entries (mean, std, incumbent, ...) are kept as they are; populations ``[P, *shape]``
     (GA's population, Nelder-Mead's simplex, iCEM's elites) become ``<name>_mean`` and ``<name>_std``;
-    one-element entries (step sizes, temperatures) are scalars; anything else (covariances, returns) is left out.
+    one-element entries (step sizes, temperatures) are scalars; anything else (covariance matrices, by
+    name, and returns) is left out.
     """
     stats: dict[str, np.ndarray] = {}
     scalars: dict[str, float] = {}
     for key, value in state.items():
         a = _np(value)
         name = _entity(key)
+        if _COVARIANCE.fullmatch(name):  # [d, d] would pass for a population of d candidates
+            continue
         if a.shape == shape and a.size > 1:
             stats[name] = a.astype(np.float64)
         elif a.ndim == len(shape) + 1 and a.shape[1:] == shape and a.shape[0] > 1:
@@ -593,6 +699,14 @@ def _summaries(state: Mapping[str, Any], shape: tuple[int, ...]) -> tuple[dict[s
         elif a.size == 1 and np.issubdtype(a.dtype, np.number):
             scalars[name] = float(a.reshape(-1)[0])
     return stats, scalars
+
+
+def _thin(sorted_values: np.ndarray, most: int) -> np.ndarray:
+    """At most ``most`` of ``sorted_values`` at evenly spaced ranks (first and last kept), float32."""
+    n = sorted_values.size
+    if n > most:
+        sorted_values = sorted_values[np.linspace(0, n - 1, most).round().astype(int)]
+    return sorted_values.astype(np.float32)
 
 
 def _spread_of(name: str, stats: Mapping[str, np.ndarray]) -> str | None:

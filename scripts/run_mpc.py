@@ -42,6 +42,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--episode-steps", type=positive_int, default=1000, help="env steps per episode (default 1000)")
     p.add_argument("--action-repeat", type=positive_int, default=None, help="with sim: env steps per decision")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of env, planner and noise (default 0)")
+    p.add_argument("--threads", type=positive_int, default=None,
+                   help="torch CPU threads (default torch's; 1 is robust on a busy machine)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where the model plans (default cpu)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/mpc-TASK-OPTIMIZER-TIME)")
     p.add_argument("--rerun", choices=("save", "spawn", "off"), default="save", help="recording (default save)")
@@ -98,6 +100,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from data.envs import RenderError, UnknownTaskError, default_action_repeat, make_env
 
+    if args.threads:
+        torch.set_num_threads(args.threads)
     if args.device == "cuda" and not torch.cuda.is_available():
         raise UsageError("--device cuda: no CUDA device is available here; use --device cpu")
     model = spec = None

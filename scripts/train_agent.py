@@ -45,6 +45,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--optimizer", default="cem", help="planner (default cem)")
     p.add_argument("--noise", type=float, default=0.3, help="exploration noise std (default 0.3)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed (default 0)")
+    p.add_argument("--threads", type=positive_int, default=None,
+                   help="torch CPU threads (default torch's; 1 is robust on a busy machine)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where to train and plan")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--rerun", choices=("save", "spawn", "off"), default="save", help="recording (default save)")
@@ -131,6 +133,8 @@ def main(argv: list[str] | None = None) -> int:
         train,
     )
 
+    if args.threads:
+        torch.set_num_threads(args.threads)
     if args.device == "cuda" and not torch.cuda.is_available():
         raise UsageError("--device cuda: no CUDA device is available here; use --device cpu")
     device = torch.device(args.device)

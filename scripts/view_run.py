@@ -4,8 +4,9 @@
     python scripts/view_run.py OUT --screenshot docs/run.png --size 1280x720
 
 The screenshot comes from rerun's native viewer running headless on software Vulkan (Mesa's
-lavapipe: Debian package ``mesa-vulkan-drivers``). Opening needs a display; without one, use
-``--screenshot`` or ``rerun --serve-web OUT/recording.rrd`` and open the URL it prints.
+lavapipe: Debian package ``mesa-vulkan-drivers``), driven until the data has loaded. Opening a
+window needs a display; without one, use ``--screenshot`` or ``rerun --serve-web OUT/recording.rrd``
+and open the URL it prints.
 """
 
 from __future__ import annotations
@@ -13,14 +14,13 @@ from __future__ import annotations
 import argparse
 import os
 import re
-import shutil
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 import _cli  # noqa: F401  first: puts the project root on sys.path
 from _cli import ArgumentParser, RunError, UsageError, positive_int, run_main
+from _recording import render_screenshot, viewer_binary
 
 MAGIC = b"RRF2"
 FOOTER = b"RRF2FOOT"
@@ -59,50 +59,9 @@ def check_recording(path: Path) -> tuple[Path, bool]:
     return path, FOOTER in tail
 
 
-def rerun_cli() -> str:
-    """The ``rerun`` executable the SDK's wheel installs (next to this Python first, then PATH)."""
-    here = Path(sys.executable).parent / "rerun"
-    found = str(here) if here.is_file() else shutil.which("rerun")
-    if found is None:
-        raise RunError("the rerun viewer was not found; install rerun-sdk (it ships the `rerun` command)")
-    return found
-
-
 def software_vulkan() -> bool:
     """Whether a Vulkan driver is installed (lavapipe or any other ICD) for the headless viewer."""
     return any(Path(d).is_dir() and any(Path(d).glob("*.json")) for d in ICD_DIRS)
-
-
-def screenshot(recording: Path, png: Path, size: str = "1280x720", timeout: float = 180) -> Path:
-    """Render ``recording`` in the headless native viewer into ``png`` (written atomically)."""
-    if not software_vulkan():
-        raise RunError("a headless screenshot needs a Vulkan driver: apt-get install mesa-vulkan-drivers")
-    png.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(prefix="view-run-") as tmp:
-        shot = Path(tmp) / "shot.png"
-        env = dict(os.environ)
-        env.setdefault("WGPU_BACKEND", "vulkan")
-        env.setdefault("RUST_LOG", "error")  # warnings would show as toasts in the screenshot
-        env.setdefault("XDG_RUNTIME_DIR", tmp)
-        cmd = [rerun_cli(), "--headless", str(recording), "--screenshot-to", str(shot), "--window-size", size,
-               "--port", "auto"]  # fmt: skip
-        try:
-            done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout, cwd=tmp)
-        except subprocess.TimeoutExpired:
-            raise RunError(f"the headless viewer took over {timeout:g} s; try a smaller --size") from None
-        if done.returncode != 0 or not shot.is_file() or shot.stat().st_size == 0:
-            lines = [x for x in (done.stderr + done.stdout).splitlines() if x.strip()]
-            why = lines[-1].strip() if lines else f"exit status {done.returncode}"
-            raise RunError(f"the headless viewer made no screenshot: {why}")
-        fd, part = tempfile.mkstemp(dir=png.parent, prefix=f".{png.name}.", suffix=".tmp")
-        os.close(fd)
-        try:
-            shutil.copyfile(shot, part)
-            os.replace(part, png)
-        except BaseException:
-            Path(part).unlink(missing_ok=True)
-            raise
-    return png
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -112,11 +71,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"note: {recording} has no footer (the run was killed?); the viewer reads it anyway, and "
               f"`rerun rrd optimize {recording} -o FIXED.rrd` rewrites it whole", file=sys.stderr)  # fmt: skip
     if args.screenshot is not None:
-        print(screenshot(recording, args.screenshot, args.size, args.timeout))
+        if not software_vulkan():
+            raise RunError("a headless screenshot needs a Vulkan driver: apt-get install mesa-vulkan-drivers")
+        print(render_screenshot(recording, args.screenshot, args.size, args.timeout))
         return 0
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) and sys.platform.startswith("linux"):
         raise RunError(f"no display to open a window on; use --screenshot PNG, or `rerun --serve-web {recording}`")
-    return subprocess.run([rerun_cli(), str(recording)]).returncode
+    return subprocess.run([viewer_binary(), str(recording)]).returncode
 
 
 if __name__ == "__main__":

@@ -33,6 +33,9 @@ from world_model.training import TrainConfig
 
 FORMAT = "latent-mpc/rssm/1"
 CHECKPOINT_NAME = "latest.pt"
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+_FILE_MODE = 0o666 & ~_UMASK
 
 
 class CheckpointError(ValueError):
@@ -111,6 +114,7 @@ def _atomic_write(path: Path, data: bytes) -> None:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
+            os.fchmod(f.fileno(), _FILE_MODE)  # mkstemp makes 0600; publish with the usual umask
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:

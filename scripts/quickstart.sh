@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# The main job on a fresh machine: set up .venv, then collect → train → plan on cartpole-swingup at
+# the cpu preset (the online PlaNet loop), and evaluate the learned model with run-mpc.
+# Leaves runs/quickstart/{curve.csv,curve.png,latest.pt,data/,recording.rrd} and
+# runs/quickstart/eval/{results.json,recording.rrd}. Resumes if interrupted (run it again).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export MUJOCO_GL="${MUJOCO_GL:-egl}" PYOPENGL_PLATFORM="${PYOPENGL_PLATFORM:-egl}"
+if [ ! -x .venv/bin/python ]; then
+  python3 -m venv .venv
+fi
+. .venv/bin/activate
+if ! python -c "import planner, world_model, data, dm_control, rerun" 2>/dev/null; then
+  python -m pip install -q --upgrade pip
+  python -m pip install -q torch==2.13.0   # the CPU build; an open range pulls a multi-GB CUDA build
+  python -m pip install -q -e .
+fi
+OUT=runs/quickstart
+RESUME=()
+[ -e "$OUT/latest.pt" ] && RESUME=(--resume)
+python scripts/train_agent.py --task cartpole-swingup --env-steps "${ENV_STEPS:-30000}" --eval-every 10000 \
+  --preset cpu --out "$OUT" "${RESUME[@]}"
+if [ ! -e "$OUT/eval/results.json" ]; then
+  rm -rf "$OUT/eval"
+  python scripts/run_mpc.py --model "$OUT" --optimizer cem --preset cpu --episodes 2 --out "$OUT/eval"
+fi
+echo "curve: $OUT/curve.png  results: $OUT/eval/results.json  view: rerun $OUT/eval/recording.rrd"
