@@ -11,16 +11,18 @@ Scripts call ``add_rerun_args(parser)`` and ``open_recording(...)``; with ``--re
 plus ``model_step`` for training, and ``race_iter`` / ``evaluations`` for the race. Every planning
 entity carries all three planning timelines, so each view works whichever one the time panel shows.
 
-Entities: ``env/camera|action|reward|return``; ``plan/returns`` (best / elite mean / mean per
-iteration), ``plan/first`` (the first planned action's distribution per iteration),
-``plan/state/<scalar>``, ``plan/candidates`` and ``plan/elites`` (sorted returns, at most 128 bars),
+Entities: ``env/camera|action|reward|return``; ``plan/returns`` (best, elite mean, worst elite and
+mean per iteration), ``plan/first`` (the first planned action's distribution per iteration),
+``plan/state/<scalar>``, ``plan/candidates`` (sorted returns, at most 128 bars),
 ``plan/params`` (policy parameters' distribution, for flat candidates),
 ``plan/horizon/<stat>`` (the distribution over the horizon); ``imagined/rewards`` (predicted reward
 per horizon step of the top candidates), ``imagined/executed_reward``, ``imagined/frames``;
 ``train/<metric>``; ``race/<terrain>/map/...`` and ``race/<terrain>/best/<optimizer>``.
 
 Subsampling: scalars every decision and iteration; camera frames, candidate bar charts, horizon
-plots and imagined rollouts every ``every``-th decision (``heavy(decision)``).
+plots and imagined rollouts every ``every``-th decision (``heavy(decision)``), and only while the
+time spent in the recorder stays within ``budget`` (default 4%) of the planning time it has seen,
+so a cheap planner is not slowed down by a fixed rate; rerun's own threads add about a third more.
 
 Horizon plots are 2-D spatial views, whose y axis points down: values are drawn negated so that up
 means larger, x spans the horizon from 0 to 2 and imagined rewards are scaled to the range printed
@@ -36,6 +38,7 @@ last flush (at most ~0.2 s lost) but has no footer: the viewer still opens it, a
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import math
 import os
@@ -51,19 +54,23 @@ import time
 import uuid
 from collections.abc import Callable, Mapping
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
-from _cli import RunError, atomic_write_bytes, positive_int
+from _cli import RunError, atomic_write_bytes, positive_float, positive_int
 
 MODES = ("save", "spawn", "off")
 LAYOUTS = ("mpc", "train", "agent", "race")
 RECORDING = "recording.rrd"
-#: Camera frames and full imagined/candidate detail every 10th decision: with PlaNet's N=1000,
-#: I=10 that is ~0.1% of plan time and ~10 MB per 1000 decisions (see BENCHMARKS.md).
+#: Camera frames and full imagined/candidate detail every 10th decision: measured ~1.5% of plan
+#: time at PlaNet's N=1000, H=12, I=10 (rendering included) and ~5 MB per 1000 decisions (~20 MB
+#: with 64x64 imagined frames).
 DEFAULT_EVERY = 10
 #: Imagined rollouts drawn per heavy decision (the best candidates of the last iteration).
 DEFAULT_TOP = 16
+#: Heavy decisions are skipped while the recorder's own time exceeds this fraction of plan time.
+DEFAULT_BUDGET = 0.04
 
 #: ``callback(iteration, candidates, returns, state)`` as ``planner.optimize`` and ``planner.mpc.MPC`` call it.
 PlanCallback = Callable[[int, Any, Any, Mapping[str, Any]], None]
@@ -75,12 +82,14 @@ _PALETTE = [
     (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207),
 ]  # fmt: skip
 _WIDTH = 2.0  # horizon plots span x in [0, 2]
+_FLUSH_ROWS = 512  # buffered scalar rows are sent when this many are pending ...
+_FLUSH_SECONDS = 1.0  # ... or this long after the last send (a live viewer lags at most this much)
 _BARS = 128  # sorted returns are drawn as at most this many bars (evenly spaced ranks, best and worst kept)
 _COVARIANCE = re.compile(r"(c|cov|covariance|.*_cov|.*_covariance)", re.IGNORECASE)
 
 
 def add_rerun_args(parser: argparse.ArgumentParser, default: str = "save") -> None:
-    """Add ``--rerun save|spawn|off``, ``--rerun-every K`` and ``--rerun-top M`` to ``parser``."""
+    """Add ``--rerun save|spawn|off``, ``--rerun-every K``, ``--rerun-top M`` and ``--rerun-budget F``."""
     g = parser.add_argument_group("recording (rerun)")
     g.add_argument("--rerun", choices=MODES, default=default,
                    help=f"save OUT/{RECORDING}, stream to a spawned viewer, or record nothing (default {default})")
@@ -88,12 +97,16 @@ def add_rerun_args(parser: argparse.ArgumentParser, default: str = "save") -> No
                    help="camera frames, candidate returns and imagined rollouts every K-th decision; "
                         f"scalars always (default {DEFAULT_EVERY})")
     g.add_argument("--rerun-top", type=positive_int, default=DEFAULT_TOP, metavar="M",
-                   help=f"imagined rollouts drawn for the M best candidates (default {DEFAULT_TOP})")  # fmt: skip
+                   help=f"imagined rollouts drawn for the M best candidates (default {DEFAULT_TOP})")
+    g.add_argument("--rerun-budget", type=positive_float, default=DEFAULT_BUDGET, metavar="F",
+                   help="skip heavy decisions while logging takes more than this fraction of planning time "
+                        f"(default {DEFAULT_BUDGET}; 1e9 never skips)")  # fmt: skip
 
 
 def recording_from_args(args: argparse.Namespace, out: Path, app: str, layout: str = "mpc") -> Recorder:
     """``open_recording`` with the options ``add_rerun_args`` parsed."""
-    return open_recording(args.rerun, out, app, layout, every=args.rerun_every, top=args.rerun_top)
+    return open_recording(args.rerun, out, app, layout, every=args.rerun_every, top=args.rerun_top,
+                          budget=args.rerun_budget)
 
 
 def open_recording(
@@ -104,18 +117,21 @@ def open_recording(
     *,
     every: int = DEFAULT_EVERY,
     top: int = DEFAULT_TOP,
+    budget: float | None = None,
     recording_id: str | None = None,
 ) -> Recorder:
     """A recorder for one run: ``save`` streams to ``out/recording.rrd`` (``recording-2.rrd``, ... if
     taken, so a resumed run never clobbers one), ``spawn`` streams to a new viewer, ``off`` records
     nothing and never imports rerun. ``layout`` picks the default blueprint (one of ``LAYOUTS``).
+    ``budget`` (a fraction; None: no limit, every ``every``-th decision is heavy) caps the recorder's
+    time relative to planning time; the CLI passes ``DEFAULT_BUDGET``.
     """
     if mode not in MODES:
         raise ValueError(f"rerun mode must be one of {', '.join(MODES)}, got {mode!r}")
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
-    if every < 1 or top < 1:
-        raise ValueError(f"every and top must be >= 1, got every={every}, top={top}")
+    if every < 1 or top < 1 or (budget is not None and not budget > 0):
+        raise ValueError(f"every and top must be >= 1 and budget > 0, got every={every}, top={top}, budget={budget}")
     if mode == "off":
         return Recorder(every, top)
     path = None
@@ -124,7 +140,7 @@ def open_recording(
             raise ValueError("--rerun save needs an output folder")
         Path(out).mkdir(parents=True, exist_ok=True)
         path = free_path(Path(out))
-    return RerunRecorder(app, layout, path, every, top, recording_id or str(uuid.uuid4()))
+    return RerunRecorder(app, layout, path, every, top, budget, recording_id or str(uuid.uuid4()))
 
 
 def free_path(out: Path) -> Path:
@@ -170,11 +186,14 @@ class Recorder:
         image ``[h, w, 3]``/``[3, h, w]`` or a callable returning one, called only on heavy decisions)."""
 
     def log_predicted(self, decision: int, env_step: int, reward: float) -> None:
-        """The executed plan's predicted reward for this decision, drawn beside the real one."""
+        """The executed plan's predicted reward for this decision, drawn beside the real one (once per
+        decision; ``log_imagined`` with the executed plan logs it on heavy decisions)."""
 
-    def log_imagined(self, decision: int, env_step: int, rollout: Any, executed: Any = None) -> None:
-        """A ``planner.Rollout`` of candidates (rewards ``[M, H]``; states as frames for pixel models);
-        ``executed``: the executed plan's ``Rollout`` (``[1, H]``), highlighted. Heavy decisions only."""
+    def log_imagined(self, decision: int, env_step: int, rollout: Any, executed: Any = None, plan: Any = None) -> None:
+        """Imagined rollouts, heavy decisions only: ``rollout`` is a ``planner.Rollout`` of candidates
+        (rewards ``[M, H]``; states as frames for pixel models) with ``executed`` the executed plan's
+        (``[1, H]``, highlighted), or an evaluator's ``rollout`` method, which is then run here on
+        ``top_candidates()`` and ``plan [*shape]`` in one batch (and its time counted in the budget)."""
 
     def log_train(self, step: int, metrics: Mapping[str, float], env_step: int | None = None) -> None:
         """Training metrics (``loss``, ``val/...``) at model update ``step``."""
@@ -206,13 +225,39 @@ class Recorder:
         self.close()
 
 
+def _charged(method: Callable[..., None]) -> Callable[..., None]:
+    """Count the time spent in ``method`` against the logging budget."""
+
+    @functools.wraps(method)
+    def timed(self: RerunRecorder, *args: Any, **kwargs: Any) -> None:
+        start = time.perf_counter()
+        try:
+            method(self, *args, **kwargs)
+        finally:
+            self.spent += time.perf_counter() - start
+
+    return timed
+
+
 class RerunRecorder(Recorder):
     """Logs to one ``rr.RecordingStream`` (per run, so tests and several runs per process stay apart)."""
 
     enabled = True
 
-    def __init__(self, app: str, layout: str, path: Path | None, every: int, top: int, recording_id: str) -> None:
+    def __init__(self, app: str, layout: str, path: Path | None, every: int, top: int, budget: float | None,
+                 recording_id: str) -> None:
         super().__init__(every, top)
+        self.budget = budget
+        self.spent = 0.0  # seconds spent in the recorder's planning-time methods
+        self.planned = 0.0  # seconds of planning seen between plan callbacks
+        self._mark = 0.0
+        self._decided = (-1, False)
+        self._predicted = -1
+        self._now: dict[str, int] = {}
+        self._applied = False
+        self._pending: dict[tuple[str, tuple[str, ...], int], tuple[dict[str, list[int]], list[np.ndarray]]] = {}
+        self._pending_rows = 0
+        self._sent = time.perf_counter()
         import rerun as rr  # the only place rerun is imported
 
         self._rr = rr
@@ -241,13 +286,21 @@ class RerunRecorder(Recorder):
 
     # ------------------------------------------------------------------ planning
     def heavy(self, decision: int) -> bool:
-        return decision % self.every == 0
+        if self._decided[0] != decision:  # decided once per decision, so every caller agrees
+            within = self.budget is None or self.spent <= self.budget * self.planned
+            self._decided = (decision, decision % self.every == 0 and within)
+        return self._decided[1]
 
     def plan_callback(self, decision: int, env_step: int, elites: int | None = None) -> PlanCallback | None:
         heavy = self.heavy(decision)
+        self._mark = time.perf_counter()
 
         def callback(iteration: int, candidates: Any, returns: Any, state: Mapping[str, Any]) -> None:
+            start = time.perf_counter()
+            self.planned += start - self._mark  # the evaluation since the last callback
             self._on_iteration(decision, env_step, heavy, elites, candidates, returns, state)
+            self._mark = time.perf_counter()
+            self.spent += self._mark - start
 
         return callback
 
@@ -256,7 +309,7 @@ class RerunRecorder(Recorder):
 
     def _on_iteration(self, decision: int, env_step: int, heavy: bool, elites: int | None,
                       candidates: Any, returns: Any, state: Mapping[str, Any]) -> None:
-        rr, rec = self._rr, self._rec
+        rr = self._rr
         it = self._plan_iter
         self._plan_iter += 1
         self._at(decision=decision, env_step=env_step, plan_iter=it)
@@ -270,28 +323,27 @@ class RerunRecorder(Recorder):
         finite = r[order[: int(ok.sum())]].astype(np.float64)
         k = min(elites or max(1, math.ceil(0.1 * finite.size)), max(finite.size, 1))
         if finite.size:
-            self._style("plan/returns", ["best", "elite mean", "mean"])
-            rec.log("plan/returns", rr.Scalars([finite[0], finite[:k].mean(), finite.mean()]))
+            self._style("plan/returns", ["best", "elite mean", "worst elite", "mean"])
+            self._scalar("plan/returns", [finite[0], finite[:k].mean(), finite[k - 1], finite.mean()])
         stats, scalars = _summaries(state, shape)
         for name, value in scalars.items():
-            rec.log(f"plan/state/{name}", rr.Scalars([value]))
+            self._scalar(f"plan/state/{name}", [value])
         if stats and len(shape) == 2:  # (H, A): the first action is what gets executed
             self._style("plan/first", [f"{name} a{j}" for name in stats for j in range(shape[1])])
-            rec.log("plan/first", rr.Scalars(np.concatenate([v[0] for v in stats.values()])))
+            self._scalar("plan/first", np.concatenate([v[0] for v in stats.values()]))
         elif stats and sum(v.size for v in stats.values()) <= 32:  # a few parameters: plot each
             self._style("plan/params", [f"{name} θ{j}" for name, v in stats.items() for j in range(v.size)])
-            rec.log("plan/params", rr.Scalars(np.concatenate([v.reshape(-1) for v in stats.values()])))
+            self._scalar("plan/params", np.concatenate([v.reshape(-1) for v in stats.values()]))
         if not heavy:
             self._top = None
             return
         if finite.size:
-            rec.log("plan/candidates", rr.BarChart(_thin(finite, _BARS)))
-            rec.log("plan/elites", rr.BarChart(_thin(finite[:k], _BARS)))
+            self._log("plan/candidates", rr.BarChart(_thin(finite, _BARS)))  # the elites are its first k bars
         if len(shape) == 2:
             self._log_horizon(stats, shape)
         else:
             for name, value in stats.items():
-                rec.log(f"plan/params/{name}", rr.BarChart(value.reshape(-1).astype(np.float32)))
+                self._log(f"plan/params/{name}", rr.BarChart(value.reshape(-1).astype(np.float32)))
         self._top = candidates[order[: self.top].copy()]
 
     def _log_horizon(self, stats: dict[str, np.ndarray], shape: tuple[int, ...]) -> None:
@@ -313,47 +365,62 @@ class RerunRecorder(Recorder):
                 continue
             strips = np.stack([np.stack([x, -value[:, j]], -1) for j in range(a)])
             labels = [f"{name} a{j}" for j in range(a)]
-            rec.log(f"plan/horizon/{name}", rr.LineStrips2D(strips, colors=colors, radii=-1.5, labels=labels))
+            self._log(f"plan/horizon/{name}", rr.LineStrips2D(strips, colors=colors, radii=-1.5, labels=labels))
             spread = _spread_of(name, stats)
             if spread is not None:
                 done.add(spread)
                 sd = stats[spread]
                 band = np.concatenate([np.stack([x, -(value[:, j] + s * sd[:, j])], -1)[None]
                                        for j in range(a) for s in (1.0, -1.0)])  # fmt: skip
-                rec.log(f"plan/horizon/{name}_band", rr.LineStrips2D(
+                self._log(f"plan/horizon/{name}_band", rr.LineStrips2D(
                     band, colors=[(*c, 140) for c in colors for _ in (0, 1)], radii=-0.75))
 
     # ------------------------------------------------------------------ the real environment
+    @_charged
     def log_env(self, decision: int, env_step: int, *, action: Any = None, reward: float | None = None,
                 episode_return: float | None = None, frame: Any = None) -> None:
-        rr, rec = self._rr, self._rec
+        rr = self._rr
         self._at_decision(decision, env_step)
         if action is not None:
             act = _np(action).reshape(-1)
             self._style("env/action", [f"a{j}" for j in range(act.size)])
-            rec.log("env/action", rr.Scalars(act))
+            self._scalar("env/action", act)
         if reward is not None:
             self._style("env/reward", ["real"], [(44, 160, 44)])
-            rec.log("env/reward", rr.Scalars([float(reward)]))
+            self._scalar("env/reward", [float(reward)])
         if episode_return is not None:
-            rec.log("env/return", rr.Scalars([float(episode_return)]))
+            self._scalar("env/return", [float(episode_return)])
         if frame is not None and self.heavy(decision):
             image = frame() if callable(frame) else frame
-            rec.log("env/camera", rr.Image(_image(_np(image))))
+            self._log("env/camera", rr.Image(_image(_np(image))))
 
+    @_charged
     def log_predicted(self, decision: int, env_step: int, reward: float) -> None:
-        self._at_decision(decision, env_step)
-        self._style("imagined/executed_reward", ["predicted"], [(255, 127, 14)])
-        self._rec.log("imagined/executed_reward", self._rr.Scalars([float(reward)]))
+        self._log_predicted(decision, env_step, reward)
 
-    def log_imagined(self, decision: int, env_step: int, rollout: Any, executed: Any = None) -> None:
-        if not self.heavy(decision) or rollout is None or rollout.rewards is None:
+    def _log_predicted(self, decision: int, env_step: int, reward: float) -> None:
+        if self._predicted == decision:  # once per decision (log_imagined may have logged it already)
             return
-        rr, rec = self._rr, self._rec
         self._at_decision(decision, env_step)
-        rewards, returns = _np(rollout.rewards), _np(rollout.returns)
+        self._predicted = decision
+        self._style("imagined/executed_reward", ["predicted"], [(255, 127, 14)])
+        self._scalar("imagined/executed_reward", [float(reward)])
+
+    @_charged
+    def log_imagined(self, decision: int, env_step: int, rollout: Any, executed: Any = None, plan: Any = None) -> None:
+        if not self.heavy(decision) or rollout is None:
+            return
+        if callable(rollout):  # an evaluator's rollout method: run it here, on the top candidates and the plan
+            if self._top is None:
+                return
+            rollout, executed = _rollout_top(rollout, self._top, plan)
+        if rollout.rewards is None:
+            return
+        rr = self._rr
+        self._at_decision(decision, env_step)
+        rewards, returns, states = _np(rollout.rewards), _np(rollout.returns), rollout.states
         if rewards.ndim == 3:  # [E, M, H]
-            rewards, returns = rewards[0], returns[0]
+            rewards, returns, states = rewards[0], returns[0], None if states is None else states[0]
         order = np.argsort(-np.where(np.isfinite(returns), returns, -np.inf), kind="stable")[: self.top]
         rewards = rewards[order]
         ex = None if executed is None or executed.rewards is None else _np(executed.rewards).reshape(-1)
@@ -370,27 +437,26 @@ class RerunRecorder(Recorder):
         m = len(order)
         shade = np.linspace(1.0, 0.25, m) if m > 1 else np.ones(1)
         colors = [(int(68 + 185 * s), int(1 + 230 * s), int(84 + 40 * s)) for s in shade]  # best brightest
-        rec.log("imagined/rewards", rr.LineStrips2D(np.stack([strip(v) for v in rewards]), colors=colors,
+        self._log("imagined/rewards", rr.LineStrips2D(np.stack([strip(v) for v in rewards]), colors=colors,
                                                     radii=-1.0))
-        rec.log("imagined/rewards/scale", rr.Points2D(
+        self._log("imagined/rewards/scale", rr.Points2D(
             [[0, 0], [0, -1], [_WIDTH, 0]], labels=[f"{lo:.3g}", f"{hi:.3g}", f"step {h - 1}"],
             radii=-1.0, colors=[(150, 150, 150)], show_labels=True))  # fmt: skip
         if ex is not None:
-            rec.log("imagined/rewards/executed", rr.LineStrips2D([strip(ex)], colors=[(255, 255, 255)], radii=-2.0,
+            self._log("imagined/rewards/executed", rr.LineStrips2D([strip(ex)], colors=[(255, 255, 255)], radii=-2.0,
                                                                  labels=["executed plan"]))
+            if ex.size:
+                self._log_predicted(decision, env_step, float(ex[0]))
         frames = None if executed is None else _frames(executed.states)
-        if frames is None:
-            states = rollout.states
-            if states is not None and tuple(states.shape)[0] == returns.shape[0]:
-                frames = _frames(states[int(order[0])][None])
+        if frames is None and states is not None and tuple(states.shape)[0] == returns.shape[0]:
+            frames = _frames(states[int(order[0])][None])
         if frames is not None:
             self._groups.add("frames")
             self._relayout()
-            rec.log("imagined/frames", rr.Image(frames))
+            self._log("imagined/frames", rr.Image(frames))
 
     # ------------------------------------------------------------------ training
     def log_train(self, step: int, metrics: Mapping[str, float], env_step: int | None = None) -> None:
-        rr, rec = self._rr, self._rec
         self._at(model_step=step, env_step=env_step)
         new = False
         for key, value in metrics.items():
@@ -401,7 +467,7 @@ class RerunRecorder(Recorder):
             if name not in self._metrics:
                 self._metrics.append(name)
                 new = True
-            rec.log(f"train/{name}", rr.Scalars([value]))
+            self._scalar(f"train/{name}", [value])
         if new:
             self._relayout()
 
@@ -411,7 +477,7 @@ class RerunRecorder(Recorder):
         if name not in self._metrics:
             self._metrics.append(name)
             self._relayout()
-        self._rec.log(f"train/{name}", self._rr.Scalars([float(episode_return)]))
+        self._scalar(f"train/{name}", [float(episode_return)])
 
     # ------------------------------------------------------------------ race
     def log_terrain(self, name: str, image: Any, low: float, high: float,
@@ -437,7 +503,7 @@ class RerunRecorder(Recorder):
         return callback
 
     def _on_race(self, terrain: str, optimizer: str, seed: int, iteration: int, candidates: Any, returns: Any) -> None:
-        rr, rec = self._rr, self._rec
+        rr = self._rr
         key = (terrain, optimizer, seed)
         r = _np(returns).reshape(-1)
         finite = r[np.isfinite(r)]
@@ -448,11 +514,11 @@ class RerunRecorder(Recorder):
         color = self._colors.setdefault(optimizer, _PALETTE[len(self._colors) % len(_PALETTE)])
         suffix = "" if seed == 0 else f"/seed{seed}"
         points = _np(candidates).reshape(r.size, -1)[:, :2]
-        rec.log(f"race/{terrain}/map/{optimizer}{suffix}", rr.Points2D(self._to_pixels(terrain, points),
+        self._log(f"race/{terrain}/map/{optimizer}{suffix}", rr.Points2D(self._to_pixels(terrain, points),
                                                                       colors=[color], radii=-2.5))
         if math.isfinite(counts[1]):
             self._style(f"race/{terrain}/best/{optimizer}{suffix}", [f"{optimizer}{suffix}"], [color])
-            rec.log(f"race/{terrain}/best/{optimizer}{suffix}", rr.Scalars([counts[1]]))
+            self._scalar(f"race/{terrain}/best/{optimizer}{suffix}", [counts[1]])
 
     def _to_pixels(self, terrain: str, points: np.ndarray) -> np.ndarray:
         """Terrain coordinates ``[N, 2]`` to image pixels (y flipped so it points up), as ``log_terrain`` drew it."""
@@ -464,15 +530,18 @@ class RerunRecorder(Recorder):
 
     # ------------------------------------------------------------------ plumbing
     def log_text(self, text: str) -> None:
-        self._rec.log("log", self._rr.TextLog(str(text)))
+        self._at()
+        self._log("log", self._rr.TextLog(str(text)))
 
     def flush(self) -> None:
+        self._send_scalars()
         self._rec.flush()
 
     def close(self) -> None:
         if self._closed:
             return
         self._closed = True
+        self._send_scalars()
         self._rec.flush()
         self._rec.disconnect()  # finishes the file: writes the footer
         if self._old_term is not None:
@@ -480,10 +549,39 @@ class RerunRecorder(Recorder):
             self._old_term = None
 
     def _at(self, **timelines: int | None) -> None:
-        self._rec.reset_time()
-        for name, value in timelines.items():
-            if value is not None:
-                self._rec.set_time(name, sequence=int(value))
+        """Where the next rows go; applied to the stream only when something is logged directly."""
+        self._now = {name: int(value) for name, value in timelines.items() if value is not None}
+        self._applied = False
+
+    def _log(self, entity: str, archetype: Any) -> None:
+        if not self._applied:
+            self._rec.reset_time()
+            for name, value in self._now.items():
+                self._rec.set_time(name, sequence=value)
+            self._applied = True
+        self._rec.log(entity, archetype)
+
+    def _scalar(self, entity: str, values: Any) -> None:
+        """Buffer one row of scalars; rows go out in columns (``send_columns``), since each ``log`` call
+        costs far more between planning iterations (cold caches, a thread wake-up) than in a loop."""
+        row = np.asarray(values, np.float64).reshape(-1)
+        key = (entity, tuple(self._now), row.size)
+        times, rows = self._pending.setdefault(key, ({name: [] for name in self._now}, []))
+        for name, value in self._now.items():
+            times[name].append(value)
+        rows.append(row)
+        self._pending_rows += 1
+        if self._pending_rows >= _FLUSH_ROWS or time.perf_counter() - self._sent > _FLUSH_SECONDS:
+            self._send_scalars()
+
+    def _send_scalars(self) -> None:
+        rr = self._rr
+        for (entity, _, _), (times, rows) in self._pending.items():
+            indexes = [rr.TimeColumn(name, sequence=values) for name, values in times.items()]
+            self._rec.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=np.stack(rows)))
+        self._pending.clear()
+        self._pending_rows = 0
+        self._sent = time.perf_counter()
 
     def _at_decision(self, decision: int, env_step: int) -> None:
         """Decision and env step, and the last plan iteration so far, so plan_iter views show it too."""
@@ -699,6 +797,24 @@ def _summaries(state: Mapping[str, Any], shape: tuple[int, ...]) -> tuple[dict[s
         elif a.size == 1 and np.issubdtype(a.dtype, np.number):
             scalars[name] = float(a.reshape(-1)[0])
     return stats, scalars
+
+
+def _rollout_top(rollout: Callable[[Any], Any], top: Any, plan: Any) -> tuple[Any, Any]:
+    """``rollout`` of the top candidates ``[M, *shape]`` and, in the same batch, the plan ``[*shape]``."""
+    import torch
+
+    if plan is None:
+        return rollout(top), None
+    both = rollout(torch.cat([top, torch.as_tensor(plan, dtype=top.dtype, device=top.device)[None]]))
+    m = top.shape[0]
+
+    def part(x: Any, sl: slice) -> Any:
+        return None if x is None else x[sl]
+
+    def split(sl: slice) -> SimpleNamespace:
+        return SimpleNamespace(returns=both.returns[sl], rewards=part(both.rewards, sl), states=part(both.states, sl))
+
+    return split(slice(0, m)), split(slice(m, m + 1))
 
 
 def _thin(sorted_values: np.ndarray, most: int) -> np.ndarray:

@@ -39,6 +39,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--warm-start", choices=("on", "off"), default=None, help="shift the last plan (default: preset)")
     p.add_argument("--noise", type=float, default=0.0, help="std of Gaussian noise on executed actions (default 0)")
     p.add_argument("--particles", type=positive_int, default=1, help="imagined rollouts per candidate (model only)")
+    p.add_argument("--policy", type=Path, default=None, help="run this policy_search.py policy.pt, no planning")
+    p.add_argument("--policy-prior", type=Path, default=None,
+                   help="plan, with this policy's rollout among the candidates and the search started there")
     p.add_argument("--episode-steps", type=positive_int, default=1000, help="env steps per episode (default 1000)")
     p.add_argument("--action-repeat", type=positive_int, default=None, help="with sim: env steps per decision")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of env, planner and noise (default 0)")
@@ -57,6 +60,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         raise UsageError("--task is required with --model sim")
     if args.model == "sim" and args.particles != 1:
         raise UsageError("--particles applies to a trained model only; the simulator is deterministic")
+    if args.policy is not None and args.policy_prior is not None:
+        raise UsageError("give --policy or --policy-prior, not both")
     return args
 
 
@@ -136,6 +141,17 @@ def main(argv: list[str] | None = None) -> int:
 
     agent = (SimulatorAgent(env, mpc, repeat) if model is None
              else LatentAgent(model, mpc, particles=args.particles, seed=args.seed))
+    if args.policy is not None or args.policy_prior is not None:
+        from world_model.policy_eval import apply_policy_flags
+
+        flag = "--policy" if args.policy is not None else "--policy-prior"
+        try:
+            agent, mpc = apply_policy_flags(agent, mpc, env, model, policy_file=args.policy,
+                                            prior_file=args.policy_prior, seed=args.seed)  # fmt: skip
+        except ValueError as e:
+            raise UsageError(f"{flag}: {e}") from None
+        settings[flag[2:].replace("-", "_")] = str(args.policy or args.policy_prior)
+        args.optimizer = "policy" if args.policy is not None else args.optimizer
     results: dict[str, Any] = {
         "task": env.task, "optimizer": args.optimizer, "settings": settings, "model": args.model, "seed": args.seed,
         "action_repeat": repeat, "episode_steps": args.episode_steps,

@@ -35,9 +35,9 @@ def one_line_error(run: subprocess.CompletedProcess, code: int, script: str | No
 
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """4 random cartpole-swingup episodes of 40 env steps (5 decisions each), collected by the script."""
+    """4 random cartpole-swingup episodes of 160 env steps (20 decisions each), collected by the script."""
     data = tmp_path_factory.mktemp("tiny") / "data"
-    r = run_script("collect_data", "--task", "cartpole-swingup", "--episodes", 4, "--episode-steps", 40,
+    r = run_script("collect_data", "--task", "cartpole-swingup", "--episodes", 4, "--episode-steps", 160,
                    "--out", data)
     assert r.returncode == 0, r.stderr
     return data

@@ -54,11 +54,11 @@ class Track:
 
 
 def synthetic_run(out: Path, decisions: int = 7, iterations: int = 3, every: int = 3, top: int = 5,
-                  optimizer: str = "cem", **options: int) -> dict[str, int]:
+                  optimizer: str = "cem", budget: float | None = None, **options: int) -> dict[str, int]:
     """Plan ``decisions`` times and log everything a run-mpc would; returns what was done."""
-    rec = R.open_recording("save", out, "test-run", "mpc", every=every, top=top)
+    rec = R.open_recording("save", out, "test-run", "mpc", every=every, top=top, budget=budget)
     opt = planner.make_optimizer(optimizer, shape=(H, A), seed=0, **options)
-    rendered, episode_return = 0, 0.0
+    rendered, episode_return, heavy = 0, 0.0, []
 
     def render() -> np.ndarray:
         nonlocal rendered
@@ -70,11 +70,16 @@ def synthetic_run(out: Path, decisions: int = 7, iterations: int = 3, every: int
     for d in range(decisions):
         evaluator = Track(0.3 * d)
         result = planner.optimize(opt, evaluator, iterations, callback=rec.plan_callback(d, d * REPEAT, elites=4))
+        if rec.heavy(d):
+            heavy.append(d)
         top_candidates = rec.top_candidates()
         assert (top_candidates is None) == (not rec.heavy(d))
         executed = evaluator.rollout(result.solution[None])
-        rollout = evaluator.rollout(top_candidates) if top_candidates is not None else None
-        rec.log_imagined(d, d * REPEAT, rollout, executed=executed)  # a None rollout is ignored
+        if d % 2:  # both ways: a precomputed Rollout (None is ignored) and the evaluator's rollout method
+            rollout = evaluator.rollout(top_candidates) if top_candidates is not None else None
+            rec.log_imagined(d, d * REPEAT, rollout, executed=executed)
+        else:
+            rec.log_imagined(d, d * REPEAT, evaluator.rollout, plan=result.solution)
         rec.log_predicted(d, d * REPEAT, float(executed.rewards[0, 0]))
         reward = float(executed.rewards[0, 0]) * 0.9
         episode_return += reward
@@ -83,8 +88,9 @@ def synthetic_run(out: Path, decisions: int = 7, iterations: int = 3, every: int
         opt.shift(1)
     rec.close()
     assert rec.path == out / "recording.rrd"
-    return {"decisions": decisions, "iterations": iterations, "heavy": len(range(0, decisions, every)),
-            "rendered": rendered}
+    if budget is None:
+        assert heavy == list(range(0, decisions, every))
+    return {"decisions": decisions, "iterations": iterations, "heavy": len(heavy), "rendered": rendered}
 
 
 def read(path: Path) -> dict[str, dict]:
@@ -125,7 +131,7 @@ def test_entities_timelines_and_rows(cem_run: tuple[Path, dict[str, int], dict[s
         # every decision
         "/env/action": d, "/env/reward": d, "/env/return": d, "/imagined/executed_reward": d,
         # heavy iterations / decisions only
-        "/plan/candidates": heavy * i, "/plan/elites": heavy * i, "/plan/horizon/mean": heavy * i,
+        "/plan/candidates": heavy * i, "/plan/horizon/mean": heavy * i,
         "/plan/horizon/mean_band": heavy * i, "/env/camera": heavy, "/imagined/rewards": heavy,
         "/imagined/rewards/executed": heavy, "/imagined/frames": heavy,
     }  # fmt: skip
@@ -161,7 +167,16 @@ def test_timeline_values(cem_run: tuple[Path, dict[str, int], dict[str, dict]]) 
     bands = column(found["/plan/horizon/mean_band"], "LineStrips2D:strips")
     assert all(len(s) == 2 * A for s in bands), "mean ± std: two strips per action dimension"
     returns = column(plan, "Scalars:scalars")
-    assert all(best >= elite >= mean for best, elite, mean in returns), "best >= elite mean >= mean"
+    assert all(best >= elite >= worst_elite >= mean for best, elite, worst_elite, mean in returns)
+
+
+def test_budget_skips_heavy_decisions_when_logging_is_dear(tmp_path: Path) -> None:
+    """A toy evaluator plans in microseconds, so any budget is overspent after decision 0."""
+    done = synthetic_run(tmp_path, decisions=6, iterations=2, every=1, budget=1e-6, population=8, elites=2)
+    assert done["heavy"] == 1 and done["rendered"] == 1
+    found = read(tmp_path / "recording.rrd")
+    assert found["/env/camera"]["rows"] == 1 and found["/plan/candidates"]["rows"] == 2
+    assert found["/plan/returns"]["rows"] == 12, "scalars are never skipped"
 
 
 def test_rrd_verify_passes(cem_run: tuple[Path, dict[str, int], dict[str, dict]]) -> None:

@@ -8,6 +8,10 @@ With m ``particles`` each candidate is imagined m times with sampled stochastic 
 return is the Monte Carlo mean Û = (1/m) Σ R⁽ⁱ⁾, standard error σ/√m (``rollout().stderr``).
 
 The belief is data: build a new evaluator per decision, or assign ``evaluator.state``.
+
+By default the rollouts take the fast path (``world_model.fast``: fused weights, row chunks, the
+same noise and the same returns up to float rounding); ``fast=False`` uses ``RSSM.imagine`` and
+``RSSM.reward`` as written, and models whose layers the fast path does not know fall back to it.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import torch
 from torch import Tensor
 
 from planner.protocols import Rollout, batch_dims
+from world_model.fast import DEFAULT_CHUNK, UnsupportedModel, draw_noise, fused_weights, imagine_rewards
 from world_model.rssm import RSSM, LatentState
 
 
@@ -32,6 +37,8 @@ class LatentEvaluator:
         discount: γ; the return is Σ_t γ^t r̂_{t+1}.
         sample: sample the prior's stochastic state (PlaNet); False follows its mean (needs m = 1).
         seed: seeds the evaluator's own generator for the sampling noise.
+        fast: imagine with ``world_model.fast`` (same results up to float rounding); False: ``RSSM.imagine``.
+        chunk: rows imagined at a time on the fast path (None: all at once).
     """
 
     def __init__(
@@ -43,6 +50,8 @@ class LatentEvaluator:
         discount: float = 1.0,
         sample: bool = True,
         seed: int = 0,
+        fast: bool = True,
+        chunk: int | None = DEFAULT_CHUNK,
     ) -> None:
         if horizon < 1 or particles < 1:
             raise ValueError(f"horizon and particles must be >= 1, got {horizon}, {particles}")
@@ -53,6 +62,7 @@ class LatentEvaluator:
         self.model = model
         self.state = state
         self.horizon, self.particles, self.discount, self.sample = int(horizon), int(particles), discount, sample
+        self.fast, self.chunk = fast, chunk
         self.shape: tuple[int, ...] = (self.horizon, model.action_dim)
         self.generator = torch.Generator(device=model.device)
         self.generator.manual_seed(int(seed))
@@ -86,8 +96,8 @@ class LatentEvaluator:
         actions = candidates.to(dev, torch.float32).reshape(e, n, 1, H, A).expand(e, n, m, H, A).reshape(-1, H, A)
         start = LatentState(*(x.to(dev)[:, None, None].expand(e, n, m, x.shape[-1]).reshape(e * n * m, -1)
                               for x in self.state))  # fmt: skip
-        states = self.model.imagine(start, actions, sample=self.sample, generator=self.generator)
-        rewards = self.model.reward(states).reshape(e, n, m, H)
+        states, rewards = self._imagine(start, actions, keep_states=decode)
+        rewards = rewards.reshape(e, n, m, H)
         per_particle = (rewards * self._weights).sum(-1)  # [e, n, m]
         returns = per_particle.mean(-1)
         stderr = per_particle.std(-1, correction=1) / math.sqrt(m) if m > 1 else None
@@ -104,3 +114,18 @@ class LatentEvaluator:
             return x[0] if len(lead) == 1 else x
 
         return Rollout(returns=out(returns), rewards=out(rewards.mean(2)), states=out(shown), stderr=out(stderr))
+
+    def _imagine(self, start: LatentState, actions: Tensor, keep_states: bool) -> tuple[LatentState | None, Tensor]:
+        """Imagined states ``[B, H]`` (when kept or on the plain path) and rewards ``[B, H]``."""
+        if self.fast:
+            try:
+                fused = fused_weights(self.model)
+            except UnsupportedModel:
+                self.fast = False
+            else:
+                B, H = actions.shape[:2]
+                noise = draw_noise(B, H, self.model.stoch_size, self.sample, self.generator, actions.device)
+                rewards, states = imagine_rewards(fused, start, actions, noise, self.chunk, keep_states)
+                return states, rewards
+        states = self.model.imagine(start, actions, sample=self.sample, generator=self.generator)
+        return states, self.model.reward(states)

@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# PlaNet's "CEM + true simulator" row at the cpu budget, and iCEM / MPPI at a tenth of CEM's evaluations.
+# Usage: bash benchmarks/sim_table.sh OUTDIR [optimizer ...]   (default: cem icem mppi)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${1:?usage: sim_table.sh OUTDIR [optimizer ...]}
+shift
+OPTS=("${@:-cem icem mppi}")
+[ $# -eq 0 ] && OPTS=(cem icem mppi)
+TASKS=(cartpole-swingup reacher-easy finger-spin cheetah-run walker-walk cup-catch)
+for opt in "${OPTS[@]}"; do
+  case "$opt" in
+    cem)  FLAGS=(--preset cpu) ;;                                          # N=100, K=10, I=4: 400 evaluations
+    icem) FLAGS=(--preset cpu --population 16 --elites 4 --iterations 3) ;; # 16+12+10 = 38 evaluations
+    mppi) FLAGS=(--preset cpu --population 10 --elites 10 --iterations 4) ;; # 40 evaluations
+  esac
+  for task in "${TASKS[@]}"; do
+    dir="$OUT/$opt-$task"
+    [ -e "$dir/results.json" ] && [ "$(python -c "import json;print(len(json.load(open('$dir/results.json'))['returns']))")" = 5 ] && continue
+    rm -rf "$dir"
+    python scripts/run_mpc.py --task "$task" --model sim --optimizer "$opt" "${FLAGS[@]}" --episodes 5 \
+      --threads 1 --rerun off --out "$dir" 2>/dev/null | tail -1
+  done
+done

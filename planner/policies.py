@@ -1,0 +1,308 @@
+"""Parametric feedback policies for policy-space search (Kochenderfer, Wheeler & Wray, ch. 10).
+
+A policy maps an observation vector to an action within bounds through a flat parameter vector θ
+of known size ``dim``, so a population of P policies is one tensor ``[P, dim]`` and every
+registered optimizer searches it unchanged. Both kinds squash their output with tanh into the box::
+
+    ô = (o − mean) / std                     observation normalization (fixed at construction)
+    linear:  a = mid + half · tanh(W ô + b)                      θ = [W (A×D), b (A)]
+    mlp:     a = mid + half · tanh(W₂ tanh(W₁ ô + b₁) + b₂)       θ = [W₁ (K×D), b₁ (K), W₂ (A×K), b₂ (A)]
+
+with ``mid``/``half`` the middle and half width of the action box, so θ = 0 is the box's middle.
+``act(theta [P, dim], obs [P, M, D]) -> [P, M, A]`` evaluates P policies on M observations each
+(policy p sees only row p). Computation runs in the observations' dtype.
+
+A policy file is one ``torch.save``d dict of plain data (``save_policy`` / ``load_policy``; loads
+with ``weights_only=True``): format, kind, obs_dim, action bounds, normalization, hidden width, θ.
+
+``PriorMixin`` / ``with_prior`` make any optimizer class take a prior candidate (a policy's
+imagined action sequence) into its first batch of every decision.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, ClassVar
+
+import torch
+from torch import Tensor
+
+from planner.optimizers.base import Optimizer
+
+FORMAT = "latent-mpc/policy/1"
+KINDS = ("linear", "mlp")
+
+
+class PolicyError(ValueError):
+    """A policy file is missing, unreadable or malformed; the message names the file."""
+
+
+class Policy:
+    """Shared parts: bounds, normalization, shape checks and the file dict. Subclasses define ``dim`` and ``_raw``.
+
+    Args:
+        obs_dim: D, the observation vector's width.
+        low, high: action bounds ``[A]`` (scalars broadcast to ``action_dim``).
+        obs_mean, obs_std: normalization ``[D]`` (default 0 and 1); std is floored at 1e-6.
+        action_dim: A; inferred from ``low``/``high`` when they are vectors.
+    """
+
+    kind: ClassVar[str] = ""
+
+    def __init__(
+        self,
+        obs_dim: int,
+        low: float | Tensor | list[float],
+        high: float | Tensor | list[float],
+        obs_mean: Tensor | list[float] | None = None,
+        obs_std: Tensor | list[float] | None = None,
+        action_dim: int | None = None,
+    ) -> None:
+        if isinstance(obs_dim, bool) or not isinstance(obs_dim, int) or obs_dim < 1:
+            raise ValueError(f"obs_dim must be a positive integer, got {obs_dim!r}")
+        low_t = torch.as_tensor(low, dtype=torch.float64).reshape(-1)
+        high_t = torch.as_tensor(high, dtype=torch.float64).reshape(-1)
+        a = action_dim if action_dim is not None else max(low_t.numel(), high_t.numel())
+        self.obs_dim, self.action_dim = int(obs_dim), int(a)
+        self.low = torch.broadcast_to(low_t, (self.action_dim,)).clone()
+        self.high = torch.broadcast_to(high_t, (self.action_dim,)).clone()
+        if not (torch.isfinite(self.low).all() and torch.isfinite(self.high).all() and (self.low < self.high).all()):
+            raise ValueError(f"action bounds must be finite with low < high, got {self.low.tolist()}, "
+                             f"{self.high.tolist()}")
+        mean = torch.zeros(obs_dim) if obs_mean is None else torch.as_tensor(obs_mean, dtype=torch.float64)
+        std = torch.ones(obs_dim) if obs_std is None else torch.as_tensor(obs_std, dtype=torch.float64)
+        if tuple(mean.shape) != (obs_dim,) or tuple(std.shape) != (obs_dim,):
+            raise ValueError(f"obs_mean and obs_std must be [{obs_dim}], got {list(mean.shape)}, {list(std.shape)}")
+        if not (torch.isfinite(mean).all() and torch.isfinite(std).all() and (std > 0).all()):
+            raise ValueError("obs_mean and obs_std must be finite, std > 0")
+        self.obs_mean = mean.to(torch.float64)
+        self.obs_std = std.to(torch.float64).clamp_min(1e-6)
+
+    @property
+    def dim(self) -> int:
+        """Size of θ."""
+        raise NotImplementedError
+
+    def _raw(self, theta: Tensor, x: Tensor) -> Tensor:
+        """Pre-squash outputs ``[P, M, A]`` of θ ``[P, dim]`` on normalized observations ``[P, M, D]``."""
+        raise NotImplementedError
+
+    def act(self, theta: Tensor, obs: Tensor) -> Tensor:
+        """Actions ``[P, M, A]`` of P policies θ ``[P, dim]`` on observations ``[P, M, D]`` (row p to policy p)."""
+        assert theta.ndim == 2 and theta.shape[1] == self.dim, (
+            f"{self.kind} policy: theta must be [P, {self.dim}], got {list(theta.shape)}"
+        )
+        assert obs.ndim == 3 and obs.shape[0] == theta.shape[0] and obs.shape[2] == self.obs_dim, (
+            f"{self.kind} policy: obs must be [P={theta.shape[0]}, M, {self.obs_dim}], got {list(obs.shape)}"
+        )
+        dtype = obs.dtype if obs.is_floating_point() else torch.float32
+        obs = obs.to(dtype)
+        x = (obs - self.obs_mean.to(obs)) / self.obs_std.to(obs)
+        mid = ((self.high + self.low) / 2).to(obs)
+        half = ((self.high - self.low) / 2).to(obs)
+        return mid + half * torch.tanh(self._raw(theta.to(obs), x))
+
+    def act_one(self, theta: Tensor, obs: Any) -> Tensor:
+        """One policy ``[dim]`` on one observation ``[D]`` -> action ``[A]`` (float32), e.g. in the real env."""
+        o = torch.as_tensor(obs, dtype=torch.float32).reshape(1, 1, -1)
+        return self.act(torch.as_tensor(theta, dtype=torch.float32).reshape(1, -1), o)[0, 0]
+
+    def zeros(self) -> Tensor:
+        """θ = 0 ``[dim]``: the box's middle action everywhere."""
+        return torch.zeros(self.dim)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The policy's description as plain data (θ not included)."""
+        return {
+            "kind": self.kind,
+            "obs_dim": self.obs_dim,
+            "action_dim": self.action_dim,
+            "low": self.low.tolist(),
+            "high": self.high.tolist(),
+            "obs_mean": self.obs_mean.tolist(),
+            "obs_std": self.obs_std.tolist(),
+            "hidden": getattr(self, "hidden", None),
+        }
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(obs_dim={self.obs_dim}, action_dim={self.action_dim}, dim={self.dim})"
+
+
+class LinearPolicy(Policy):
+    """``a = mid + half · tanh(W ô + b)``; θ = ``[W.flatten() (A·D), b (A)]``, ``dim = A·(D + 1)``."""
+
+    kind: ClassVar[str] = "linear"
+
+    @property
+    def dim(self) -> int:
+        return self.action_dim * (self.obs_dim + 1)
+
+    def _raw(self, theta: Tensor, x: Tensor) -> Tensor:
+        a, d = self.action_dim, self.obs_dim
+        W = theta[:, : a * d].reshape(-1, a, d)
+        b = theta[:, a * d :]
+        return torch.einsum("pmd,pad->pma", x, W) + b[:, None, :]
+
+
+class MLPPolicy(Policy):
+    """One hidden tanh layer of ``hidden`` units; θ = ``[W₁ (K·D), b₁ (K), W₂ (A·K), b₂ (A)]``.
+
+    Args:
+        hidden: K, the hidden width (default 16); the rest as ``Policy``.
+    """
+
+    kind: ClassVar[str] = "mlp"
+
+    def __init__(self, obs_dim: int, low: Any, high: Any, obs_mean: Any = None, obs_std: Any = None,
+                 action_dim: int | None = None, hidden: int = 16) -> None:  # fmt: skip
+        super().__init__(obs_dim, low, high, obs_mean, obs_std, action_dim)
+        if isinstance(hidden, bool) or not isinstance(hidden, int) or hidden < 1:
+            raise ValueError(f"hidden must be a positive integer, got {hidden!r}")
+        self.hidden = int(hidden)
+
+    @property
+    def dim(self) -> int:
+        k, a, d = self.hidden, self.action_dim, self.obs_dim
+        return k * d + k + a * k + a
+
+    def _raw(self, theta: Tensor, x: Tensor) -> Tensor:
+        k, a, d = self.hidden, self.action_dim, self.obs_dim
+        sizes = [k * d, k, a * k, a]
+        w1, b1, w2, b2 = torch.split(theta, sizes, dim=1)
+        h = torch.tanh(torch.einsum("pmd,pkd->pmk", x, w1.reshape(-1, k, d)) + b1[:, None, :])
+        return torch.einsum("pmk,pak->pma", h, w2.reshape(-1, a, k)) + b2[:, None, :]
+
+
+def make_policy(kind: str, obs_dim: int, low: Any, high: Any, obs_mean: Any = None, obs_std: Any = None,
+                hidden: int = 16) -> Policy:  # fmt: skip
+    """A ``linear`` or ``mlp`` policy (``hidden`` applies to mlp only)."""
+    if kind == "linear":
+        return LinearPolicy(obs_dim, low, high, obs_mean, obs_std)
+    if kind == "mlp":
+        return MLPPolicy(obs_dim, low, high, obs_mean, obs_std, hidden=hidden)
+    raise ValueError(f"unknown policy kind {kind!r}; choose from: {', '.join(KINDS)}")
+
+
+# ---------------------------------------------------------------------- files
+def save_policy(path: str | os.PathLike[str], policy: Policy, theta: Tensor, extra: dict[str, Any] | None = None
+                ) -> Path:  # fmt: skip
+    """Write ``policy`` with parameters ``theta [dim]`` to ``path`` atomically (temp file + rename)."""
+    theta = torch.as_tensor(theta, dtype=torch.float32).detach().cpu().reshape(-1)
+    if theta.numel() != policy.dim:
+        raise ValueError(f"theta must have {policy.dim} entries for {policy!r}, got {theta.numel()}")
+    payload = {"format": FORMAT, **policy.to_dict(), "theta": theta.clone(), "extra": dict(extra or {})}
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(buf.getvalue())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_policy(path: str | os.PathLike[str]) -> tuple[Policy, Tensor]:
+    """The policy and its θ ``[dim]`` saved at ``path``; PolicyError naming the file if it is not a valid one."""
+    path = Path(path)
+    if not path.is_file():
+        raise PolicyError(f"{path}: no policy file there")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated zip, not a torch file, bad pickle: torch raises many kinds
+        first = (str(e).strip().splitlines() or [""])[0][:160]  # torch's messages run to many lines
+        raise PolicyError(f"{path}: unreadable or corrupt policy file ({type(e).__name__}: {first})") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        got = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise PolicyError(f"{path}: not a policy file (format {got!r}, expected {FORMAT!r})")
+    try:
+        kind = payload["kind"]
+        policy = make_policy(
+            kind, int(payload["obs_dim"]), payload["low"], payload["high"], payload["obs_mean"], payload["obs_std"],
+            hidden=int(payload["hidden"]) if kind == "mlp" else 16,
+        )  # fmt: skip
+        theta = torch.as_tensor(payload["theta"], dtype=torch.float32).reshape(-1)
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise PolicyError(f"{path}: malformed policy file ({type(e).__name__}: {e})") from None
+    if theta.numel() != policy.dim or not torch.isfinite(theta).all():
+        raise PolicyError(f"{path}: theta must be {policy.dim} finite numbers for {policy!r}, got {theta.numel()}")
+    return policy, theta
+
+
+# ---------------------------------------------------------------------- prior candidates for MPC
+class PriorMixin:
+    """Mixed in before an optimizer class: the first ``ask()`` of every decision carries a prior candidate.
+
+    ``prior_source()`` is called at the first ask after ``reset()`` or ``shift()`` (a new decision)
+    and gives ``[*shape]`` (or None for no prior this time); its last row of candidates is replaced
+    by the prior, so the optimizer is told its return like any other candidate (elite-based
+    families then refit around it when it is good). Optimizers with a data-space Gaussian ``mean``
+    attribute of the candidate's shape (CEM, iCEM, MPPI, rank ES) also start their distribution at
+    the prior; the others (OpenAI ES's read-only mean, CMA-ES in its normalized space, GA, local,
+    Hooke-Jeeves, Nelder-Mead) get the candidate only, since they expose no public way to move
+    their start.
+    """
+
+    prior_source: Callable[[], Tensor | None] | None = None
+
+    def _reset(self) -> None:  # type: ignore[misc]
+        super()._reset()  # type: ignore[misc]
+        self._prior_pending = True
+
+    def shift(self, steps: int = 1) -> None:
+        super().shift(steps)  # type: ignore[misc]
+        self._prior_pending = True
+
+    def ask(self) -> Tensor:
+        pending = getattr(self, "_prior_pending", True)
+        prior = self.prior_source() if pending and self.prior_source is not None else None
+        self._prior_pending = False
+        if prior is not None:
+            prior = self.clip(torch.as_tensor(prior, dtype=torch.float32, device=self.device))  # type: ignore[attr-defined]
+            assert tuple(prior.shape) == self.shape, (  # type: ignore[attr-defined]
+                f"prior must be {list(self.shape)}, got {list(prior.shape)}"  # type: ignore[attr-defined]
+            )
+            mean = getattr(self, "mean", None)
+            settable = not isinstance(getattr(type(self), "mean", None), property)
+            if settable and isinstance(mean, Tensor) and tuple(mean.shape) == self.shape:  # type: ignore[attr-defined]
+                self.mean = prior.to(mean.dtype).clone()
+        candidates = super().ask()  # type: ignore[misc]
+        if prior is not None:
+            candidates = candidates.clone()
+            candidates[-1] = prior
+        return candidates
+
+
+_PRIOR_CLASSES: dict[type, type] = {}
+
+
+def with_prior(opt: Optimizer, prior_source: Callable[[], Tensor | None]) -> Optimizer:
+    """A fresh optimizer like ``opt`` (same class, shape, bounds, seed, options) that injects ``prior_source()``."""
+    cls = type(opt)
+    if issubclass(cls, PriorMixin):
+        cls = cls.__mro__[2]
+    sub = _PRIOR_CLASSES.get(cls)
+    if sub is None:
+        sub = _PRIOR_CLASSES[cls] = type(f"{cls.__name__}WithPrior", (PriorMixin, cls), {})
+    new = sub(opt.shape, low=opt.low, high=opt.high, seed=opt.seed, device=opt.device, **opt.options)
+    new.prior_source = prior_source
+    new.reset()
+    return new
+
+
+def discount_weights(horizon: int, discount: float, like: Tensor | None = None) -> Tensor:
+    """``[γ^0, ..., γ^{T-1}]`` as a float64 tensor (on ``like``'s device)."""
+    if not 0.0 < discount <= 1.0 or math.isnan(discount):
+        raise ValueError(f"discount must be in (0, 1], got {discount}")
+    device = like.device if like is not None else None
+    return discount ** torch.arange(int(horizon), dtype=torch.float64, device=device)

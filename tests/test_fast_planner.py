@@ -1,0 +1,150 @@
+"""The fast imagination path equals the plain one (rewards, states, returns, the plan CEM picks); bench pieces."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+from conftest import one_line_error, run_script
+from torch import nn
+
+import planner
+from world_model import fast
+from world_model import planner_bench as pb
+from world_model.evaluators import LatentEvaluator
+from world_model.rssm import RSSM, LatentState
+
+H, A = 5, 2
+
+
+def small_model(seed: int = 0) -> RSSM:
+    torch.manual_seed(seed)
+    return RSSM("proprio", (3,), A, deter=24, stoch=6, hidden=20, layers=2, embed=8).eval()
+
+
+def belief(model: RSSM, batch: int, seed: int = 1) -> LatentState:
+    g = torch.Generator().manual_seed(seed)
+    return LatentState(torch.randn(batch, model.deter_size, generator=g).tanh(),
+                       torch.randn(batch, model.stoch_size, generator=g))  # fmt: skip
+
+
+@pytest.mark.parametrize("sample", [True, False])
+@pytest.mark.parametrize("chunk", [None, 4, 7])
+def test_imagine_rewards_equals_imagine_then_reward(sample: bool, chunk: int | None) -> None:
+    """Same noise, same rewards and states, whatever the chunking (7 does not divide 17)."""
+    model, B = small_model(), 17
+    start = belief(model, B)
+    actions = torch.rand(B, H, A, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    with torch.no_grad():
+        ref_states = model.imagine(start, actions, sample=sample, generator=torch.Generator().manual_seed(3))
+        ref = model.reward(ref_states)
+    noise = fast.draw_noise(B, H, model.stoch_size, sample, torch.Generator().manual_seed(3), torch.device("cpu"))
+    rewards, states = fast.imagine_rewards(fast.fused_weights(model), start, actions, noise, chunk, keep_states=True)
+    assert rewards.shape == (B, H) and states.deter.shape == (B, H, model.deter_size)
+    torch.testing.assert_close(rewards, ref, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(states.deter, ref_states.deter, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(states.stoch, ref_states.stoch, rtol=1e-5, atol=1e-5)
+    assert not rewards.is_inference()  # callers may use the output freely
+    with pytest.raises(AssertionError, match=r"actions must be \[B, H, 2\]"):
+        fast.imagine_rewards(fast.fused_weights(model), start, actions[..., :1], noise)
+
+
+def test_latent_evaluator_fast_equals_plain_with_envs_and_particles() -> None:
+    model, E, N = small_model(), 2, 6
+    beliefs = belief(model, E)
+    cands = torch.rand(E, N, H, A, generator=torch.Generator().manual_seed(4)) * 2 - 1
+    kw = {"particles": 3, "discount": 0.9, "seed": 7}
+    quick = LatentEvaluator(model, beliefs, H, **kw).rollout(cands)
+    plain = LatentEvaluator(model, beliefs, H, fast=False, **kw).rollout(cands)
+    assert quick.returns.shape == (E, N) and quick.states.shape == (E, N, H, 3)
+    for a, b in ((quick.returns, plain.returns), (quick.rewards, plain.rewards), (quick.stderr, plain.stderr),
+                 (quick.states, plain.states)):  # fmt: skip
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_cem_picks_the_same_plan_on_both_paths() -> None:
+    """PlaNet's CEM (scaled down) through the fast and the plain evaluator: the same plan for a fixed seed."""
+    model = small_model(seed=3)
+    start = belief(model, 1, seed=5)
+    plans = []
+    for use_fast in (True, False):
+        opt = planner.make_optimizer("cem", shape=(H, A), seed=0, population=64, elites=8, iterations=4)
+        ev = LatentEvaluator(model, start, H, seed=11, fast=use_fast, chunk=24)
+        plans.append(planner.optimize(opt, ev))
+    torch.testing.assert_close(plans[0].solution, plans[1].solution, rtol=1e-4, atol=1e-5)
+    assert plans[0].best_return == pytest.approx(plans[1].best_return, rel=1e-5, abs=1e-5)
+
+
+def test_fused_weights_follow_parameter_updates() -> None:
+    """An optimizer step changes the parameters in place; the cached fused weights must not go stale."""
+    model = small_model()
+    start = belief(model, 1)
+    cands = torch.rand(8, H, A, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    before = LatentEvaluator(model, start, H, sample=False).evaluate(cands)
+    assert fast.fused_weights(model) is fast.fused_weights(model)  # cached while nothing changes
+    with torch.no_grad():
+        for p in model.reward_head.parameters():
+            p.mul_(2.0)
+    after = LatentEvaluator(model, start, H, sample=False).evaluate(cands)
+    plain = LatentEvaluator(model, start, H, sample=False, fast=False).evaluate(cands)
+    torch.testing.assert_close(after, plain, rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(after, before)
+
+
+def test_unknown_layers_fall_back_to_the_plain_path() -> None:
+    model = small_model()
+    model.reward_head = nn.Sequential(nn.Linear(model.deter_size + model.stoch_size, 16), nn.ReLU(), nn.Linear(16, 1))
+    with pytest.raises(fast.UnsupportedModel, match="reward_head"):
+        fast.fuse(model)
+    start, cands = belief(model, 1), torch.zeros(4, H, A)
+    ev = LatentEvaluator(model, start, H, seed=1)
+    torch.testing.assert_close(ev.evaluate(cands), LatentEvaluator(model, start, H, seed=1, fast=False).evaluate(cands))
+    assert ev.fast is False
+
+
+def test_fast_activations_match_torch() -> None:
+    x = torch.cat([torch.linspace(-100, 100, 2001), torch.tensor([0.0, -1e-8, 1e-8, 30.0, -30.0, 19.99])])
+    x = x.reshape(-1, 3)
+    scratch = torch.empty(x.numel())
+    torch.testing.assert_close(fast.elu_(x.clone(), scratch), F.elu(x), rtol=0, atol=1e-6)
+    torch.testing.assert_close(fast.softplus_(x, torch.empty_like(x)), F.softplus(x), rtol=1e-6, atol=1e-6)
+
+
+def test_flop_count_from_layer_shapes() -> None:
+    """PlaNet's transition: 0.77 MFLOP (REFERENCE.md), the same from the module shapes and the fused weights."""
+    model = pb.planet_model()
+    flops = pb.transition_flops(model)
+    assert flops == 2 * fast.fused_weights(model).macs_per_transition()
+    assert flops == 2 * ((30 + 1) * 200 + 3 * 200 * (200 + 200) + 200 * 200 + 200 * 60 + 230 * 200 + 200 * 200 + 200)
+
+
+def test_bench_contenders_plan_within_bounds() -> None:
+    model = small_model()
+    problem = pb.Problem(population=32, horizon=H, iterations=2, elites=4)
+    start = belief(model, 1)
+    contenders = {"ours": pb.OurPlanner(model, start, problem), "plain": pb.PlainLoopPlanner(model, start, problem)}
+    if pb.torchrl_version()[0] is not None:
+        contenders["torchrl"] = pb.TorchRLPlanner(model, start, problem)
+    runs = pb.interleaved(contenders, repeats=1)
+    for name, fn in contenders.items():
+        action = fn().reshape(-1)
+        assert action.shape == (A,) and bool(((action >= -1) & (action <= 1)).all()), (name, action)
+        assert len(runs[name]) == 1 and runs[name][0].wall > 0
+    fit = pb.fit_overhead([(1.0, 3.0), (2.0, 5.0), (4.0, 9.0)])
+    assert fit["fixed_s"] == pytest.approx(1.0) and fit["per_unit_s"] == pytest.approx(2.0)
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [(["--threads", "0"], "--threads"), (["--json", "/nonexistent-dir/x.json"], "/nonexistent-dir"),
+     (["--device", "tpu"], "--device")],
+)  # fmt: skip
+def test_bench_script_rejects_bad_arguments(args: list[str], needle: str) -> None:
+    line = one_line_error(run_script("bench_planner", *args, timeout=120), 2, "bench_planner")
+    assert needle in line
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_bench_script_refuses_cuda_without_a_gpu() -> None:
+    line = one_line_error(run_script("bench_planner", "--device", "cuda", timeout=120), 2, "bench_planner")
+    assert "no CUDA device" in line

@@ -1,0 +1,342 @@
+"""The planner's hot path: the RSSM's prior rollout and reward head with fused weights, chunked for the cache.
+
+``imagine_rewards(fused, start, actions, noise)`` computes exactly what ``model.reward(model.imagine(start,
+actions))`` computes (same noise, same arithmetic up to float rounding) but arranged for speed:
+
+* the action half of the GRU's input layer is applied to all H steps in one matmul before the loop
+  (only the stochastic half, z_{t-1}, is left inside it). The input layer's ELU sits between it and the
+  GRU's W_ih, so W_ih itself cannot be folded into it;
+* the two matmuls that read h_t, the GRU's hidden projection W_hh (needed at step t+1) and the prior's
+  first layer (step t), are one matmul with a concatenated weight;
+* every op writes into buffers allocated once per call (``out=``, in-place activations), and h_t, z_t go
+  straight into one ``[H, C, D + S]`` feature buffer, so the reward head reads it without a concat;
+* the candidates are processed in row chunks (``chunk`` rows, the whole horizon each), so the
+  elementwise work of a step stays in L2 cache instead of streaming ``[N, 600]`` tensors through memory
+  (measured 10x faster per element at 128-256 rows than at 1000);
+* the reward head runs once per chunk over all H steps, after the recurrent loop;
+* noise is drawn once up front (the same draw as ``RSSM.imagine``), nothing is read back to the host.
+
+``fused_weights(model)`` builds the rearranged weights and caches them on the model's parameters'
+version counters, so an optimizer step (or ``load_state_dict``) invalidates the cache automatically.
+Device-agnostic: the same code runs on CUDA (where chunking matters less; ``chunk=None`` for one
+chunk); a CUDA-graphs capture is not implemented.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import weakref
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from world_model.rssm import RSSM, LatentState
+
+#: Rows per chunk on the CPU: 128-256 keeps a step's activations in a core's L2 (measured best near 256 at N=1000).
+DEFAULT_CHUNK = 256
+
+
+class UnsupportedModel(ValueError):
+    """The RSSM's layers are not the Linear/ELU/GRUCell stack this fast path rearranges."""
+
+
+@dataclass(frozen=True)
+class FusedRSSM:
+    """An RSSM's transition prior and reward head, weights transposed to ``[in, out]`` and fused.
+
+    Sizes: D deter, S stoch, A action, U the transition's hidden width.
+    """
+
+    w_in_z: Tensor
+    """``[S, U]`` the GRU input layer's weight on z_{t-1}."""
+    w_in_a: Tensor
+    """``[A, U]`` its weight on a_t (applied to all steps before the loop)."""
+    b_in: Tensor
+    """``[U]``."""
+    w_ih: Tensor
+    """``[U, 3D]`` the GRU's input projection (gates r, z, n)."""
+    b_ih: Tensor
+    """``[3D]``."""
+    w_h: Tensor
+    """``[D, 3D + U]`` W_hh and the prior's first layer, both reading h_t, as one matmul."""
+    b_h: Tensor
+    """``[3D + U]``."""
+    w_prior: Tensor
+    """``[U, 2S]`` the prior's output layer (mean, raw std)."""
+    b_prior: Tensor
+    """``[2S]``."""
+    reward: tuple[tuple[Tensor, Tensor], ...]
+    """The reward head's layers ``(W [in, out], b [out])``, ELU between them, input ``[h, z]``."""
+    min_std: float
+    """The prior's std floor."""
+    scratch: dict = field(default_factory=dict, compare=False, repr=False)
+    """Cached scratch buffers by (chunk, horizon, thread), see ``buffers``."""
+
+    @property
+    def sizes(self) -> tuple[int, int, int, int]:
+        """``(D, S, A, U)``."""
+        return self.w_h.shape[0], self.w_in_z.shape[0], self.w_in_a.shape[0], self.w_in_z.shape[1]
+
+    def macs_per_transition(self) -> int:
+        """Multiply-accumulates of every linear/GRU layer for one imagined transition, reward head included."""
+        D, S, A, U = self.sizes
+        macs = (S + A) * U + U * 3 * D + D * 3 * D + D * U + U * 2 * S
+        return macs + sum(w.shape[0] * w.shape[1] for w, _ in self.reward)
+
+
+def _layers(seq: nn.Module, who: str) -> list[nn.Linear]:
+    """The Linear layers of a Linear, ELU, Linear, ... Sequential (ELU with alpha 1 between them)."""
+    mods = list(seq.children()) if isinstance(seq, nn.Sequential) else []
+    linears = mods[0::2]
+    acts = mods[1::2]
+    ok = bool(mods) and all(isinstance(m, nn.Linear) for m in linears)
+    ok = ok and all(isinstance(m, nn.ELU) and m.alpha == 1.0 for m in acts)
+    if not ok:
+        raise UnsupportedModel(f"fast path: {who} must be Linear, ELU, ..., got {seq}")
+    return linears  # type: ignore[return-value]
+
+
+def fuse(model: RSSM) -> FusedRSSM:
+    """Rearrange ``model``'s transition prior and reward head (detached copies, on the model's device)."""
+    pre = _layers(model.pre_gru, "pre_gru")
+    prior = _layers(model.prior_net, "prior_net")
+    head = _layers(model.reward_head, "reward_head")
+    if len(pre) != 1 or len(prior) != 2 or not isinstance(model.gru, nn.GRUCell) or model.gru.bias is False:
+        raise UnsupportedModel("fast path: expects pre_gru Linear+ELU, prior_net Linear+ELU+Linear, a biased GRUCell")
+    S = model.stoch_size
+    with torch.no_grad():
+        w_in = pre[0].weight.detach()
+        gru = model.gru
+
+        def t(x: Tensor) -> Tensor:
+            return x.detach().t().contiguous()
+
+        return FusedRSSM(
+            w_in_z=t(w_in[:, :S]),
+            w_in_a=t(w_in[:, S:]),
+            b_in=pre[0].bias.detach().clone(),
+            w_ih=t(gru.weight_ih),
+            b_ih=gru.bias_ih.detach().clone(),
+            w_h=t(torch.cat([gru.weight_hh, prior[0].weight], 0)),
+            b_h=torch.cat([gru.bias_hh, prior[0].bias]).detach().clone(),
+            w_prior=t(prior[1].weight),
+            b_prior=prior[1].bias.detach().clone(),
+            reward=tuple((t(lin.weight), lin.bias.detach().clone()) for lin in head),
+            min_std=float(model.min_std),
+        )
+
+
+# One cached FusedRSSM per model, keyed by its parameters' identities and version counters (every
+# in-place update, e.g. an optimizer step or load_state_dict, bumps a version).
+_CACHE: weakref.WeakKeyDictionary[nn.Module, tuple[tuple[tuple[int, int], ...], FusedRSSM]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def _key(model: RSSM) -> tuple[tuple[int, int], ...]:
+    mods = (model.pre_gru, model.gru, model.prior_net, model.reward_head)
+    return tuple((id(p), p._version) for m in mods for p in m.parameters())
+
+
+def fused_weights(model: RSSM) -> FusedRSSM:
+    """``fuse(model)``, cached until any of the model's transition or reward parameters changes."""
+    key = _key(model)
+    hit = _CACHE.get(model)
+    if hit is not None and hit[0] == key:
+        return hit[1]
+    fused = fuse(model)
+    _CACHE[model] = (key, fused)
+    return fused
+
+
+def draw_noise(
+    batch: int, horizon: int, stoch: int, sample: bool, generator: torch.Generator | None, device: torch.device
+) -> Tensor | None:
+    """The prior noise ``[H, B, S]``, the same draw ``RSSM.imagine`` makes (None when not sampling)."""
+    if not sample:
+        return None
+    return torch.randn((horizon, batch, stoch), generator=generator, device=device, dtype=torch.float32)
+
+
+#: Rows of the reward head's input processed at a time (a multiple of the chunk): ~1000 rows keep its
+#: hidden activations in L2 while the matmuls stay large.
+REWARD_ROWS = 1024
+
+
+class _Buffers:
+    """Scratch tensors for chunks of up to C rows; ``take(c)`` views them, contiguous, for c rows.
+
+    Each buffer is one flat allocation, so a short last chunk still gets contiguous tensors. They are
+    cached between calls (``buffers``): fresh large allocations are zero pages, and faulting them in
+    on every call cost as much as the reward head's matmuls.
+    """
+
+    def __init__(self, f: FusedRSSM, C: int, H: int, device: torch.device) -> None:
+        D, S, _, U = f.sizes
+        widths = [w.shape[1] for w, _ in f.reward[:-1]]
+        self.reward_steps = max(1, min(H, REWARD_ROWS // C))
+        R = self.reward_steps
+        # name -> shape as a function of the chunk's rows c
+        self.shapes = {
+            "a_proj": lambda c: (H, c, U), "x": lambda c: (c, U), "gi": lambda c: (c, 3 * D),
+            "hh": lambda c: (c, 3 * D + U), "gates": lambda c: (c, 2 * D), "n": lambda c: (c, D),
+            "stats": lambda c: (c, 2 * S), "std": lambda c: (c, S), "feat": lambda c: (H, c, D + S),
+            "scratch": lambda c: (R * c, max([U, *widths])), "reward": lambda c: (H * c, 1),
+            **{f"hidden{i}": (lambda c, w=w: (R * c, w)) for i, w in enumerate(widths)},
+        }  # fmt: skip
+        self.flat = {k: torch.empty(math.prod(shape(C)), device=device) for k, shape in self.shapes.items()}
+
+    def take(self, c: int) -> dict[str, Tensor]:
+        out = {}
+        for k, shape in self.shapes.items():
+            size = shape(c)
+            out[k] = self.flat[k][: math.prod(size)].view(size)
+        return out
+
+
+def buffers(f: FusedRSSM, C: int, H: int) -> _Buffers:
+    """The cached scratch buffers for chunks of C rows and horizon H (one set per thread)."""
+    per_model = f.scratch
+    key = (C, H, threading.get_ident())
+    if key not in per_model:
+        if len(per_model) >= 8:  # many shapes (a sweep): keep memory bounded
+            per_model.clear()
+        per_model[key] = _Buffers(f, C, H, f.w_h.device)
+    return per_model[key]
+
+
+def softplus_(x: Tensor, out: Tensor) -> Tensor:
+    """softplus(x) = max(x, log(1 + exp(min(x, 20)))) into ``out`` (ATen's CPU kernel is ~10x slower).
+
+    Within 1e-6 of ``F.softplus`` (the only difference: log(1 + e^x) for very negative x rounds to 0).
+    """
+    if x.device.type != "cpu":
+        return out.copy_(F.softplus(x))
+    torch.clamp_max(x, 20.0, out=out)
+    out.exp_().add_(1.0).log_()
+    return torch.maximum(out, x, out=out)
+
+
+def elu_(x: Tensor, scratch: Tensor) -> Tensor:
+    """ELU (alpha 1) in place as max(x, exp(min(x, 0)) - 1), using ``scratch`` (>= x's numel) for exp.
+
+    ATen's CPU ``elu``/``expm1`` kernels are not vectorized (1.3 ns per element here, as much as the
+    GRU's gates together); four vectorized passes through a cached buffer cost a third of that. The
+    result differs from ``F.elu`` by at most one rounding of ``exp - 1`` near 0 (< 1e-7 absolute).
+    """
+    if x.device.type != "cpu":
+        return F.elu_(x)
+    e = scratch.view(-1)[: x.numel()].view(x.shape)
+    torch.clamp_max(x, 0.0, out=e)
+    e.exp_().sub_(1.0)
+    return torch.maximum(x, e, out=x)
+
+
+def _chunk_rewards(
+    f: FusedRSSM,
+    h0: Tensor,
+    z0: Tensor,
+    actions: Tensor,
+    noise: Tensor | None,
+    buf: dict[str, Tensor],
+    feat: Tensor,
+    out: Tensor,
+    reward_steps: int,
+) -> None:
+    """One chunk: start ``h0 [C, D]``, ``z0 [C, S]``, actions ``[C, H, A]``, noise ``[H, C, S]`` -> ``out [C, H]``.
+
+    Writes h_t, z_t into ``feat [H, C, D + S]``; ``buf`` holds the chunk's scratch tensors.
+    """
+    C, H, A = actions.shape
+    D, S, _, U = f.sizes
+    a_proj, x, gi, hh, gates, n, stats, std = (buf[k] for k in ("a_proj", "x", "gi", "hh", "gates", "n", "stats",
+                                                                 "std"))  # fmt: skip
+    torch.addmm(f.b_in, actions.transpose(0, 1).reshape(H * C, A), f.w_in_a, out=a_proj.view(H * C, U))
+    gh = hh[:, : 3 * D]
+    torch.addmm(f.b_h[: 3 * D], h0, f.w_h[:, : 3 * D], out=gh)
+    h_prev, z_prev = h0, z0
+    for t in range(H):
+        # GRU input: ELU(W z_{t-1} + (W a_t + b)), then its projection onto the three gates.
+        torch.addmm(a_proj[t], z_prev, f.w_in_z, out=x)
+        elu_(x, buf["scratch"])
+        torch.addmm(f.b_ih, x, f.w_ih, out=gi)
+        # r, u = σ(gi + gh); n = tanh(gi_n + r * gh_n); h = (1 - u) n + u h_prev = lerp(n, h_prev, u).
+        torch.add(gi[:, : 2 * D], gh[:, : 2 * D], out=gates)
+        gates.sigmoid_()
+        torch.addcmul(gi[:, 2 * D :], gates[:, :D], gh[:, 2 * D :], out=n)
+        n.tanh_()
+        h = feat[t, :, :D]
+        torch.lerp(n, h_prev, gates[:, D:], out=h)
+        # h_t through W_hh (for step t+1) and the prior's first layer (for step t) in one matmul.
+        if t < H - 1:
+            torch.addmm(f.b_h, h, f.w_h, out=hh)
+        else:
+            torch.addmm(f.b_h[3 * D :], h, f.w_h[:, 3 * D :], out=hh[:, 3 * D :])
+        p = hh[:, 3 * D :]
+        elu_(p, buf["scratch"])
+        torch.addmm(f.b_prior, p, f.w_prior, out=stats)
+        z = feat[t, :, D:]
+        if noise is None:
+            z.copy_(stats[:, :S])
+        else:
+            softplus_(stats[:, S:], std).add_(f.min_std)
+            torch.addcmul(stats[:, :S], std, noise[t], out=z)
+        h_prev, z_prev = h, z
+    # The reward head once over all H steps of the chunk, a few steps' rows at a time: [H * C, D + S] -> [H * C].
+    rows = feat.view(H * C, D + S)
+    reward = buf["reward"]
+    block = reward_steps * C
+    for r0 in range(0, H * C, block):
+        y = rows[r0 : r0 + block]
+        for i, (w, b) in enumerate(f.reward[:-1]):
+            hidden = buf[f"hidden{i}"][: y.shape[0]]
+            torch.addmm(b, y, w, out=hidden)
+            elu_(hidden, buf["scratch"])
+            y = hidden
+        w, b = f.reward[-1]
+        torch.addmm(b, y, w, out=reward[r0 : r0 + block])
+    out.copy_(reward.view(H, C).t())
+
+
+def imagine_rewards(
+    fused: FusedRSSM,
+    start: LatentState,
+    actions: Tensor,
+    noise: Tensor | None,
+    chunk: int | None = DEFAULT_CHUNK,
+    keep_states: bool = False,
+) -> tuple[Tensor, LatentState | None]:
+    """Predicted rewards ``[B, H]`` of imagining ``actions [B, H, A]`` from ``start [B]``.
+
+    Equals ``model.reward(model.imagine(start, actions))`` when ``noise [H, B, S]`` is the draw
+    ``imagine`` would make (``draw_noise``), or None for the prior mean. ``chunk`` rows are imagined at a
+    time (None: all at once). With ``keep_states`` the imagined states ``[B, H]`` are returned too.
+    """
+    D, S, A, _ = fused.sizes
+    B, H = actions.shape[:2]
+    assert tuple(actions.shape) == (B, H, A), f"actions must be [B, H, {A}], got {list(actions.shape)}"
+    assert tuple(start.deter.shape) == (B, D) and tuple(start.stoch.shape) == (B, S), (
+        f"start must be deter [{B}, {D}], stoch [{B}, {S}], got {list(start.deter.shape)}, {list(start.stoch.shape)}"
+    )
+    assert noise is None or tuple(noise.shape) == (H, B, S), f"noise must be [{H}, {B}, {S}], got {list(noise.shape)}"
+    device = fused.w_h.device
+    C = B if chunk is None else max(1, min(int(chunk), B))
+    # Outputs are allocated outside inference mode so callers may use them freely (in-place ops, autograd).
+    rewards = torch.empty(B, H, device=device)
+    feat_all = torch.empty(B, H, D + S, device=device) if keep_states else None
+    with torch.inference_mode():
+        actions = actions.to(device, torch.float32)
+        h0, z0 = start.deter.to(device, torch.float32), start.stoch.to(device, torch.float32)
+        scratch = buffers(fused, C, H)
+        for c0 in range(0, B, C):
+            rows = slice(c0, min(c0 + C, B))
+            buf = scratch.take(rows.stop - c0)
+            _chunk_rewards(fused, h0[rows], z0[rows], actions[rows], None if noise is None else noise[:, rows],
+                           buf, buf["feat"], rewards[rows], scratch.reward_steps)  # fmt: skip
+            if feat_all is not None:
+                feat_all[rows].copy_(buf["feat"].transpose(0, 1))
+    states = None if feat_all is None else LatentState(feat_all[..., :D], feat_all[..., D:])
+    return rewards, states
