@@ -590,6 +590,7 @@ class RerunRecorder(Recorder):
     def _style(self, entity: str, names: list[str], colors: list[tuple[int, int, int]] | None = None) -> None:
         if entity not in self._styled:
             self._styled.add(entity)
+            colors = colors or [_PALETTE[i % len(_PALETTE)] for i in range(len(names))]  # distinct per series
             self._rec.log(entity, self._rr.SeriesLines(names=names, colors=colors), static=True)
 
     def _catch_sigterm(self) -> None:

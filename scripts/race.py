@@ -21,7 +21,6 @@ OUT/results.json (refused if OUT already holds one).
 
 from __future__ import annotations
 
-import argparse
 import math
 import statistics
 import sys
@@ -30,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import _cli  # before the project's packages: it puts the project root on the import path
+import _recording
 import torch
 from torch import Tensor
 from tqdm import tqdm
@@ -236,13 +236,8 @@ def lqr_table(result: dict[str, Any], seeds: int) -> str:
     return "\n".join(lines)
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, exit 2 (via run_main), no usage dump
-        raise _cli.UsageError(message)
-
-
 def main(argv: list[str] | None = None) -> int:
-    parser = _Parser(prog="race.py", description=__doc__.splitlines()[0])
+    parser = _cli.ArgumentParser(prog="race.py", description=__doc__.splitlines()[0])
     parser.add_argument("--terrain", default="all", help=f"one of {', '.join(TERRAINS)}, or all (default)")
     parser.add_argument("--seeds", type=_cli.positive_int, default=10, help="seeds per optimizer (default 10)")
     parser.add_argument("--budget", type=_cli.positive_int, default=None,
@@ -250,7 +245,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--lqr", action="store_true", help="measure evaluations to 5%% of the LQR optimum instead")
     parser.add_argument("--horizon", type=_cli.positive_int, default=10, help="LQR plan length H (default 10)")
     parser.add_argument("--optimizers", default="all", help="comma-separated registry names, or all (default)")
-    parser.add_argument("--out", type=Path, default=None, help="folder for results.json (default: print only)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="folder for results.json and recording.rrd (default: print only)")
+    _recording.add_rerun_args(parser)
     args = parser.parse_args(argv)
     # Batches here are tiny: intra-op threads only add synchronization (a reduction over 5 numbers
     # took ~3 ms with 2 threads on the project's machines, 16 µs with one).
@@ -276,9 +273,16 @@ def main(argv: list[str] | None = None) -> int:
         budget = args.budget or 2000
         terrains = list(TERRAINS) if args.terrain == "all" else [args.terrain]
         results = []
-        with tqdm(total=len(terrains) * len(names) * args.seeds, desc="race", unit="run") as bar:
+        # Saving needs --out; without it only a spawned viewer records anything.
+        mode = "off" if args.rerun == "save" and out is None else args.rerun
+        rec = _recording.open_recording(mode, out, "race", layout="race", every=args.rerun_every, top=args.rerun_top)
+        with rec, tqdm(total=len(terrains) * len(names) * args.seeds, desc="race", unit="run") as bar:
             for name in terrains:
-                results.append(race(TERRAINS[name], names, args.seeds, budget, progress=bar))
+                terrain = TERRAINS[name]
+                rec.log_terrain(name, terrain.image(128), float(terrain.low), float(terrain.high),
+                                tuple(float(v) for v in terrain.optimum))
+                results.append(race(terrain, names, args.seeds, budget, progress=bar,
+                                    callback=rec.race_callback(seeds=min(args.seeds, 3))))
         print("\n\n".join(terrain_table(r, args.seeds) for r in results))
         record = {"mode": "terrains", "command": command, "seeds": args.seeds, "budget": budget, "terrains": results}
     if out is not None:

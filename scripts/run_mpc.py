@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import _cli  # first: sets MUJOCO_GL and puts the project root on sys.path
+import _recording
 from _cli import ArgumentParser, RunError, UsageError, nonnegative_int, positive_int, run_main
 
 PRESET_NAMES = ("planet", "cpu", "tiny")
@@ -49,8 +50,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="torch CPU threads (default torch's; 1 is robust on a busy machine)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where the model plans (default cpu)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/mpc-TASK-OPTIMIZER-TIME)")
-    p.add_argument("--rerun", choices=("save", "spawn", "off"), default="save", help="recording (default save)")
-    p.add_argument("--rerun-every", type=positive_int, default=10, help="full detail every k-th decision")
+    _recording.add_rerun_args(p)
     args = p.parse_args(argv)
     if not (math.isfinite(args.noise) and args.noise >= 0):
         raise UsageError(f"--noise must be a finite number >= 0, got {args.noise}")
@@ -159,27 +159,37 @@ def main(argv: list[str] | None = None) -> int:
     }
     plan_ms: list[float] = []
     total = args.episodes * env.max_decisions
+    rec = _recording.recording_from_args(args, out, "run_mpc", layout="mpc")
+    elites = settings.get("elites")
     try:
-        with tqdm(total=total, unit="dec", desc=f"{env.task} {args.optimizer}", dynamic_ncols=True) as bar:
+        with rec, tqdm(total=total, unit="dec", desc=f"{env.task} {args.optimizer}", dynamic_ncols=True) as bar:
             for episode in range(args.episodes):
                 agent.reset()
                 obs = env.reset(seed=args.seed * 10_007 + episode)
                 ret, done = 0.0, False
                 while not done:
-                    action = agent(obs)
-                    plan_ms.append(mpc.last_plan.time_ms)
+                    decision, env_step = results["decisions"], results["env_steps"]
+                    action = agent(obs, callback=rec.plan_callback(decision, env_step, elites=elites))
+                    plan = mpc.last_plan
+                    plan_ms.append(plan.time_ms)
+                    evaluator = getattr(agent, "evaluator", None)
+                    if rec.heavy(decision) and evaluator is not None and hasattr(evaluator, "rollout"):
+                        rec.log_imagined(decision, env_step, evaluator.rollout, plan=plan.solution)
                     obs, reward, done = env.step(action)
                     ret += reward
+                    rec.log_env(decision, env_step, action=action, reward=reward, episode_return=ret,
+                                frame=lambda: env.render(64))
                     results["decisions"] += 1
                     results["env_steps"] += repeat
                     bar.update(1)
                     bar.set_postfix(ep=episode, env_step=results["env_steps"], ret=f"{ret:.1f}",
                                     plan_ms=f"{plan_ms[-1]:.0f}")
+                rec.log_eval(results["env_steps"], ret, name="episode_return")
                 results["returns"].append(ret)
                 results.update(summarize(results["returns"]), ms_per_decision=float(np.mean(plan_ms)))
                 _cli.atomic_write_json(out / RESULTS, results)
     finally:
-        if isinstance(agent, SimulatorAgent):
+        if hasattr(agent, "close"):
             agent.close()
     print(
         f"{env.task} {args.optimizer} model={args.model}: return {results['mean']:.1f} ± {results['stderr'] or 0:.1f} "

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import _cli  # first: sets MUJOCO_GL and puts the project root on sys.path
+import _recording
 from _cli import ArgumentParser, RunError, StopFlag, UsageError, nonnegative_int, positive_int, run_main
 
 CURVE = "curve.csv"
@@ -49,7 +50,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="torch CPU threads (default torch's; 1 is robust on a busy machine)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where to train and plan")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
-    p.add_argument("--rerun", choices=("save", "spawn", "off"), default="save", help="recording (default save)")
+    _recording.add_rerun_args(p)
     args = p.parse_args(argv)
     if not (math.isfinite(args.noise) and args.noise >= 0):
         raise UsageError(f"--noise must be a finite number >= 0, got {args.noise}")
@@ -174,11 +175,24 @@ def main(argv: list[str] | None = None) -> int:
                              high=env.action_high, seed=s, device=device, **plan_options)
         return MPC(opt, warm_start=plan_preset.warm_start, noise_std=noise, seed=s + 1)
 
-    def play(policy: Any, index: int, stop: StopFlag) -> dict[str, np.ndarray]:
+    def play(policy: Any, index: int, stop: StopFlag, record: bool = False) -> dict[str, np.ndarray]:
+        """One episode; with ``record`` its planning is logged on the run's decision/env_step timelines."""
+        first = store.num_steps  # decisions of the dataset so far: the timelines never restart
+        t = [0]
+
         def act(obs: np.ndarray) -> np.ndarray:
             if stop():
                 raise KeyboardInterrupt  # abandon the unfinished episode; everything before it is saved
-            return policy(obs)
+            if not record or not rec.enabled:
+                return policy(obs)
+            decision = first + t[0]
+            t[0] += 1
+            action = policy(obs, callback=rec.plan_callback(decision, decision * repeat))
+            if rec.heavy(decision) and policy.evaluator is not None:
+                rec.log_imagined(decision, decision * repeat, policy.evaluator.rollout,
+                                 plan=policy.mpc.last_plan.solution)
+            rec.log_env(decision, decision * repeat, action=action, frame=lambda: env.render(64))
+            return action
 
         return run_episode(env, act, seed=episode_seeds(args.seed, index)[0])
 
@@ -189,7 +203,8 @@ def main(argv: list[str] | None = None) -> int:
     def wall() -> float:
         return round(wall_before + time.perf_counter() - wall0, 1)
 
-    with StopFlag() as stop, tqdm(total=args.env_steps, unit="env step", dynamic_ncols=True,
+    rec = _recording.recording_from_args(args, out, "train_agent", layout="agent")
+    with rec, StopFlag() as stop, tqdm(total=args.env_steps, unit="env step", dynamic_ncols=True,
                                   desc=env.task) as bar:
         # ---------------------------------------------------------------- seed episodes
         while store.num_episodes < S:
@@ -261,8 +276,10 @@ def main(argv: list[str] | None = None) -> int:
                     eval_index = 1_000_000 + pos  # evaluation episodes have seeds of their own
                     ev = play(LatentAgent(model, planner_for(eval_index, 0.0), seed=eval_index), eval_index, stop)
                     row["eval_return"] = round(float(ev["reward"].sum()), 2)
+                    rec.log_eval(env_steps, row["eval_return"])
                     bar.write(f"env step {env_steps}: eval return {row['eval_return']:.1f}")
             row["wall_s"] = wall()
+            rec.log_eval(env_steps, row["train_return"], name="train_return")
             rows.append(row)
             write_curve(out, rows)
             bar.update(store.num_env_steps - bar.n)
@@ -292,13 +309,15 @@ def main(argv: list[str] | None = None) -> int:
                     raise RunError(f"{e}; stopped, kept the last good checkpoint {ckpt}") from None
                 step = result.step
                 last.update(loss=float(result.last.get("loss", float("nan"))))
+                rec.log_train(step, {k: v for k, v in last.items() if isinstance(v, float)},
+                              env_step=store.num_env_steps)
                 save(step)
                 if result.stopped:
                     raise KeyboardInterrupt
                 continue
             model.eval()
             index = store.num_episodes
-            episode = play(LatentAgent(model, planner_for(index, args.noise), seed=index), index, stop)
+            episode = play(LatentAgent(model, planner_for(index, args.noise), seed=index), index, stop, record=True)
             store.append(episode)
             record(index, episode)
     evals = [(r["env_steps"], r["eval_return"]) for r in rows if r.get("eval_return") not in (None, "")]

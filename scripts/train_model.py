@@ -17,23 +17,26 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import time
 from pathlib import Path
 from typing import Any
 
 import _cli
-from _cli import RunError, UsageError, atomic_write_text, nonnegative_int, positive_int, prepare_out, run_main
+import _recording
+from _cli import (
+    ArgumentParser,
+    RunError,
+    StopFlag,
+    UsageError,
+    atomic_write_text,
+    nonnegative_int,
+    positive_int,
+    prepare_out,
+    run_main,
+)
 
 PRESET_NAMES = ("cpu", "planet", "tiny")
 METRICS = "metrics.jsonl"
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports bad arguments as one line (UsageError, exit 2)."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        raise UsageError(message)
 
 
 def fraction(text: str) -> float:
@@ -48,7 +51,7 @@ def fraction(text: str) -> float:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = _Parser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", required=True, type=Path, help="dataset folder (collect_data.py's --out)")
     p.add_argument("--out", required=True, type=Path, help="run folder: latest.pt, metrics.jsonl")
     p.add_argument("--steps", required=True, type=positive_int, help="total updates to reach")
@@ -71,6 +74,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="torch intra-op threads (default 1: on shared CPU cores two contending threads made these small "
         "recurrent updates 3-20x slower; 0: torch's choice)",
     )
+    _recording.add_rerun_args(p)
     return p.parse_args(argv)
 
 
@@ -122,29 +126,6 @@ def append_metrics(path: Path, record: dict[str, Any]) -> None:
         f.write(json.dumps(record) + "\n")
         f.flush()
         os.fsync(f.fileno())
-
-
-class StopFlag:
-    """First SIGINT asks the loop to stop (it saves a checkpoint); a second one interrupts at once."""
-
-    def __init__(self) -> None:
-        self.set = False
-        self._old: Any = None
-
-    def __enter__(self) -> StopFlag:
-        self._old = signal.signal(signal.SIGINT, self._handle)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        signal.signal(signal.SIGINT, self._old)
-
-    def _handle(self, signum: int, frame: object) -> None:
-        if self.set:
-            raise KeyboardInterrupt
-        self.set = True
-
-    def __call__(self) -> bool:
-        return self.set
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -283,6 +264,7 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
 
     def on_metrics(step: int, record: dict[str, Any]) -> None:
         append_metrics(out / METRICS, record)
+        rec.log_train(step, {k: float(v) for k, v in record.items() if k != "step"})
         last_metrics.update(record)
         bar.write(
             f"step {step}: loss {record['loss']:.3f}  val_obs_mse {record['val_obs_mse']:.4f}  "
@@ -295,6 +277,7 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
     def on_step(step: int, values: dict[str, float]) -> None:
         bar.update(1)
         if step % 10 == 0 or step == args.steps:
+            rec.log_train(step, {"loss": values["loss"], "kl": values["kl"]})
             now = time.perf_counter()
             sps = (step - t0[1]) / max(now - t0[0], 1e-9)
             bar.set_postfix(
@@ -303,7 +286,8 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
             )  # fmt: skip
             t0[:] = [now, step]
 
-    with StopFlag() as stop, tqdm(total=args.steps, initial=start, unit="step", dynamic_ncols=True) as bar:
+    rec = _recording.recording_from_args(args, out, "train_model", layout="train")
+    with rec, StopFlag() as stop, tqdm(total=args.steps, initial=start, unit="step", dynamic_ncols=True) as bar:
         try:
             result = train(
                 model, optimizer, batches, config, steps=args.steps, start_step=start, generator=generator,

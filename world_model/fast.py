@@ -12,9 +12,14 @@ actions))`` computes (same noise, same arithmetic up to float rounding) but arra
   straight into one ``[H, C, D + S]`` feature buffer, so the reward head reads it without a concat;
 * the candidates are processed in row chunks (``chunk`` rows, the whole horizon each), so the
   elementwise work of a step stays in L2 cache instead of streaming ``[N, 600]`` tensors through memory
-  (measured 10x faster per element at 128-256 rows than at 1000);
+  (measured 2-4x faster per element at 128-256 rows than at 1000, and the matmuls gain too);
 * the reward head runs once per chunk over all H steps, after the recurrent loop;
-* noise is drawn once up front (the same draw as ``RSSM.imagine``), nothing is read back to the host.
+* noise is drawn once up front (the same draw as ``RSSM.imagine``), nothing is read back to the host;
+* ELU and softplus are computed from vectorized exp/log passes (ATen's CPU ``elu`` and ``softplus``
+  kernels measured 3x and 10x slower).
+
+``torch.compile`` was measured and does not pay here (CPU inductor, torch 2.13: 147 ms vs 131 ms eager for
+one PlaNet evaluation, plus ~25 s of compilation), so there is no compiled variant.
 
 ``fused_weights(model)`` builds the rearranged weights and caches them on the model's parameters'
 version counters, so an optimizer step (or ``load_state_dict``) invalidates the cache automatically.
@@ -35,7 +40,7 @@ from torch import Tensor, nn
 
 from world_model.rssm import RSSM, LatentState
 
-#: Rows per chunk on the CPU: 128-256 keeps a step's activations in a core's L2 (measured best near 256 at N=1000).
+#: Rows per chunk on the CPU: 128-500 measured alike at N=1000 (1 thread), all clearly better than 1000 or 32-64.
 DEFAULT_CHUNK = 256
 
 
@@ -225,7 +230,7 @@ def elu_(x: Tensor, scratch: Tensor) -> Tensor:
 
     ATen's CPU ``elu``/``expm1`` kernels are not vectorized (1.3 ns per element here, as much as the
     GRU's gates together); four vectorized passes through a cached buffer cost a third of that. The
-    result differs from ``F.elu`` by at most one rounding of ``exp - 1`` near 0 (< 1e-7 absolute).
+    result differs from ``F.elu`` by the rounding of ``exp - 1`` near 0 (~1e-7 absolute).
     """
     if x.device.type != "cpu":
         return F.elu_(x)
