@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
 # PlaNet's "CEM + true simulator" row at the cpu budget, and iCEM / MPPI at a tenth of CEM's evaluations.
-# Usage: bash benchmarks/sim_table.sh OUTDIR [optimizer ...]   (default: cem icem mppi)
+# Usage: [TASKS="a b"] bash benchmarks/sim_table.sh OUTDIR [optimizer ...]   (default: cem icem mppi, six tasks)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:?usage: sim_table.sh OUTDIR [optimizer ...]}
 shift
-OPTS=("${@:-cem icem mppi}")
+
+OPTS=("$@")
 [ $# -eq 0 ] && OPTS=(cem icem mppi)
-TASKS=(cartpole-swingup reacher-easy finger-spin cheetah-run walker-walk cup-catch)
+read -r -a TASKS <<< "${TASKS:-cartpole-swingup reacher-easy finger-spin cheetah-run walker-walk cup-catch}"
 for opt in "${OPTS[@]}"; do
   case "$opt" in
     cem)  FLAGS=(--preset cpu) ;;                                          # N=100, K=10, I=4: 400 evaluations

@@ -42,20 +42,40 @@ class ArgumentParser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
+#: Longest error line printed: messages that quote a library's exception (torch's unpickler writes a
+#: paragraph) are cut here rather than flooding the terminal.
+MAX_MESSAGE = 600
+
+
+def one_line(message: object) -> str:
+    """``message`` as one line (newlines and runs of spaces collapsed), at most ``MAX_MESSAGE`` characters."""
+    text = " ".join(str(message).split())
+    return text if len(text) <= MAX_MESSAGE else text[: MAX_MESSAGE - 1] + "…"
+
+
 def run_main(main: Callable[[list[str] | None], int | None], argv: list[str] | None = None) -> None:
     """Run ``main`` and turn known errors into one line on stderr with the right exit code."""
     prog = Path(sys.argv[0]).name
     try:
         code = main(argv)
     except UsageError as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
+        print(f"{prog}: error: {one_line(e)}", file=sys.stderr)
         sys.exit(2)
     except RunError as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
+        print(f"{prog}: error: {one_line(e)}", file=sys.stderr)
         sys.exit(1)
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         sys.exit(130)
+    except (RuntimeError, ImportError) as e:
+        # `import mujoco` itself fails on a MUJOCO_GL it does not know (or a backend it cannot load),
+        # wherever a module imports it: an environment problem, not a bug to show a traceback for.
+        if "MUJOCO_GL" not in str(e):
+            raise
+        print(f"{prog}: error: MuJoCo cannot start with MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r} "
+              f"({one_line(e)}); use MUJOCO_GL=egl (Mesa or a GPU), osmesa, or off when no frames are needed",
+              file=sys.stderr)  # fmt: skip
+        sys.exit(1)
     sys.exit(code or 0)
 
 
@@ -133,6 +153,36 @@ def prepare_out(out: Path, *, resume: bool = False, markers: tuple[str, ...] = (
     except OSError as e:
         raise UsageError(f"--out {out} is not writable ({e.strerror})") from None
     return out
+
+
+def dataset_error(e: Exception, root: Path, flag: str = "--data") -> UsageError | RunError:
+    """Sort a ``data.store.DatasetError`` about the folder ``root`` the user named with ``flag``.
+
+    A folder that is not a dataset at all (missing, a file, empty, no or an unreadable meta.json) is a
+    usage error; a dataset whose episode files are damaged (truncated, tampered, a foreign file named
+    like an episode) is a run error: the command was right, the data is not.
+    """
+    from data.store import META_FILE, DatasetMeta
+
+    try:
+        DatasetMeta.from_json((Path(root) / META_FILE).read_text())
+    except Exception:
+        return UsageError(f"{flag}: {e}")
+    return RunError(f"{flag}: {e}")
+
+
+def checkpoint_error(e: Exception, path: Path | str, flag: str = "--model") -> UsageError | RunError:
+    """Sort a ``world_model.checkpoint.CheckpointError`` for the checkpoint the user named with ``flag``.
+
+    No checkpoint there, another kind of file, or a model for another task or observation shape is a
+    usage error; a checkpoint file that is there but cannot be read (truncated, corrupt) is a run error.
+    """
+    from world_model.checkpoint import checkpoint_path
+
+    damaged = checkpoint_path(path).is_file() and any(
+        s in str(e) for s in ("unreadable or corrupt", "does not describe a valid RSSM", "has no valid spec")
+    )
+    return (RunError if damaged else UsageError)(f"{flag}: {e}")
 
 
 class StopFlag:

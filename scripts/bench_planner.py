@@ -52,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     from tqdm import tqdm
 
+    from world_model import fast
     from world_model import planner_bench as pb
     from world_model.fast import DEFAULT_CHUNK
 
@@ -68,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     load_start = os.getloadavg()
 
     def contenders(problem: pb.Problem, ablation: bool) -> dict:
+        fast.clear_caches(model)  # so that the memory measurement counts the fast path's weights and buffers
         belief = pb.random_belief(model, problem.envs)
         out = {"ours": pb.OurPlanner(model, belief, problem)}
         if ablation:
@@ -91,7 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     main_runs = pb.interleaved(main_set, repeats, args.device, on_step=bar.update)
     small_runs = pb.interleaved(small_set, small_repeats, args.device, on_step=bar.update)
     bar.update(len(main_set) + len(small_set))  # the warm-ups
-    memory = {name: pb.peak_rss_increase(fn) for name, fn in main_set.items()}
+    memory = {name: pb.peak_tensor_memory(fn) for name, fn in contenders(base, ablation=False).items()}
+    memory["process_max_rss_mib"] = pb.process_max_rss_mib()
     peak_again = pb.matmul_peak(repeats=3 if args.quick else 5, device=args.device)  # the peak, after the drift too
     bar.update()
     peak_gflops = max(peak[f"{clock}_gflops"], peak_again[f"{clock}_gflops"])
@@ -191,13 +194,13 @@ def _table(r: dict, main_s: dict, small_s: dict) -> str:
         f"  per transition: N=1000 {r['us_per_transition_n1000']:.2f} us, N=100 {r['us_per_transition_n100']:.2f} us "
         f"(ratio {r['per_transition_cost_ratio_n100_vs_n1000']:.2f})",
         "",
-        f"  {'contender':<10} {'N=1000 s':>10} {'median':>8} {'N=100 ms':>10} {'median':>8} {'peak RSS +MiB':>14}",
+        f"  {'contender':<10} {'N=1000 s':>10} {'median':>8} {'N=100 ms':>10} {'median':>8} {'peak MiB':>9}",
     ]
     for name in main_s:
-        mem = r["memory_n1000"].get(name, {}).get("peak_rss_increase_mib")
+        mem = r["memory_n1000"].get(name, {}).get("peak_tensor_mib")
         lines.append(f"  {name:<10} {main_s[name]['best_s']:>10.3f} {main_s[name]['median_s']:>8.3f} "
                      f"{small_s[name]['best_s'] * 1e3:>10.1f} {small_s[name]['median_s'] * 1e3:>8.1f} "
-                     f"{_fmt(mem, '.1f'):>14}")  # fmt: skip
+                     f"{_fmt(mem, '.1f'):>9}")  # fmt: skip
     if r["torchrl"]["version"] is None:
         lines.append(f"  torchrl: {r['torchrl']['reason_null']}")
     lines.append("")
@@ -223,18 +226,25 @@ def _plot(scaling: dict, sweeps: dict, clock: str, threads: int) -> bytes:
 
     labels = {"population": "candidates N", "horizon": "horizon H", "iterations": "iterations I",
               "envs": "environments E planned together"}  # fmt: skip
-    fig, axes = plt.subplots(1, len(sweeps), figsize=(4 * len(sweeps), 3.6))
-    for ax, key in zip(axes, sweeps, strict=True):
+    from matplotlib.ticker import NullFormatter
+
+    fig, axes = plt.subplots(2, 2, figsize=(9, 7))
+    for ax, key in zip(axes.flat, sweeps, strict=True):
         rows = scaling[key]
         x = [r[key] for r in rows]
         y = [r["seconds"] for r in rows]
         ax.loglog(x, y, "o-", label="measured")
         ax.loglog(x, [y[-1] * v / x[-1] for v in x], "--", color="gray", label="linear through the largest")
+        ax.set_xticks(x, [str(v) for v in x])
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel(labels[key])
         ax.set_ylabel(f"seconds per decision ({clock})")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle(f"Latent CEM planning time (others at PlaNet's N=1000, H=12, I=10; {threads} thread(s))")
+    fig.suptitle(
+        f"Latent CEM planning time per decision, the others at PlaNet's N=1000, H=12, I=10\n"
+        f"(PlaNet-size RSSM, {threads} thread(s), {clock} clock)"
+    )
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)

@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     except MetaMismatchError as e:
         raise UsageError(str(e)) from None
     except DatasetError as e:
-        raise RunError(str(e)) from None
+        raise _cli.dataset_error(e, args.out, "--out") from None
     first = entries[-1].index + 1 if entries else 0
 
     returns: list[float] = []

@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
     options = optimizer_options(args)
-    model = spec = data = None
+    model = spec = data = store = None
     if args.model != "sim":
         from world_model.checkpoint import CheckpointError, load_model, read_checkpoint
 
@@ -164,16 +164,20 @@ def main(argv: list[str] | None = None) -> int:
             model, spec = load_model(args.model)
             named = read_checkpoint(args.model).get("extra", {}).get("data")
         except CheckpointError as e:
-            raise UsageError(f"--model: {e}") from None
+            raise _cli.checkpoint_error(e, args.model) from None
         if spec.obs_kind != "proprio":
             raise UsageError(f"--model {args.model} observes pixels; policy search needs a proprio model")
         if args.task is not None and args.task != spec.task:
             raise UsageError(f"--model {args.model} was trained on {spec.task}, not --task {args.task}")
         args.task = spec.task
+        if args.data is not None and not args.data.is_dir():
+            what = "is a file, expected a dataset folder" if args.data.exists() else "no such dataset folder"
+            raise UsageError(f"--data {args.data}: {what}")
         data = args.data or next((Path(d) for d in (named, Path(args.model) / "data") if d and Path(d).is_dir()),
                                  None)  # fmt: skip
-        if data is None or not Path(data).is_dir():
+        if data is None:
             raise UsageError(f"--data: no dataset for --model {args.model} (it names {named!r}); pass --data DIR")
+        store = _open_data(Path(data), spec, args.model)
     try:
         repeat = spec.action_repeat if spec is not None else (args.action_repeat or default_action_repeat(args.task))
         env = make_env(args.task, seed=args.seed, action_repeat=repeat, episode_steps=args.episode_steps)
@@ -197,7 +201,6 @@ def main(argv: list[str] | None = None) -> int:
                          hidden=args.hidden or 16)  # fmt: skip
     opt = build_optimizer(args, policy.dim, options)
     options = dict(opt.options)
-    out = _cli.prepare_out(out, markers=(RESULTS,))
 
     starts_info: list[Any]
     if model is None:
@@ -213,8 +216,14 @@ def main(argv: list[str] | None = None) -> int:
     else:
         from world_model.policy_eval import LatentPolicyEvaluator
 
-        beliefs, starts_info = _latent_starts(model, Path(data), args.rollouts, base + 300_000)
+        beliefs, starts_info = _latent_starts(model, store, args.rollouts, base + 300_000)
         evaluator = LatentPolicyEvaluator(model, policy, beliefs, horizon, discount=args.discount, seed=args.seed)
+    try:
+        out = _cli.prepare_out(out, markers=(RESULTS,))  # only now: every input above is checked
+    except UsageError:
+        if hasattr(evaluator, "close"):
+            evaluator.close()
+        raise
 
     settings = {"policy": args.policy, "dim": policy.dim, "hidden": getattr(policy, "hidden", None),
                 "generations": args.generations, "rollouts": args.rollouts, "horizon": horizon,
@@ -295,21 +304,33 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _latent_starts(model: Any, data: Path, m: int, seed: int) -> tuple[Any, list[list[int]]]:
-    """m beliefs filtered from random (episode, time) pairs of the dataset at ``data``, and the pairs."""
-    import numpy as np
-    import torch
-
+def _open_data(data: Path, spec: Any, model_path: str) -> Any:
+    """The dataset at ``data``, checked to hold what the model at ``model_path`` (its ``spec``) observes."""
     from data.store import DatasetError, EpisodeStore
-    from world_model.policy_eval import filter_starts
-    from world_model.rssm import LatentState
 
     try:
         store = EpisodeStore.open(data)
     except DatasetError as e:
-        raise UsageError(f"--data: {e}") from None
+        raise _cli.dataset_error(e, data) from None
+    m = store.meta
+    if (m.task, m.obs_kind, tuple(m.obs_shape)) != (spec.task, spec.obs_kind, tuple(spec.obs_shape)):
+        raise UsageError(f"--data {data} holds {m.task} {m.obs_kind} observations {list(m.obs_shape)}; --model "
+                         f"{model_path} was trained on {spec.task} {spec.obs_kind} observations "
+                         f"{list(spec.obs_shape)}")  # fmt: skip
     if store.num_episodes == 0:
         raise UsageError(f"--data {data} holds no episodes")
+    return store
+
+
+def _latent_starts(model: Any, store: Any, m: int, seed: int) -> tuple[Any, list[list[int]]]:
+    """m beliefs filtered from random (episode, time) pairs of the dataset ``store``, and the pairs."""
+    import numpy as np
+    import torch
+
+    from data.store import DatasetError
+    from world_model.policy_eval import filter_starts
+    from world_model.rssm import LatentState
+
     rng = np.random.default_rng(seed)
     indices = store.indices()
     deters, stochs, pairs = [], [], []

@@ -26,17 +26,19 @@ import statistics
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import _cli  # before the project's packages: it puts the project root on the import path
 import _recording
-import torch
-from torch import Tensor
-from tqdm import tqdm
 
-import planner
-from world_model.terrains import TERRAINS, Terrain
-from world_model.toy import LinearQuadratic
+# torch and the project's packages are imported where they are used, so a mistyped flag is
+# reported at once instead of after torch's import (seconds on a busy machine).
+if TYPE_CHECKING:
+    from torch import Tensor
+    from tqdm import tqdm
+
+    import planner
+    from world_model.terrains import Terrain
 
 #: Options per optimizer for the 2-D race. Small populations suit two dimensions: the Gaussian
 #: and population methods get 50 candidates (10 elites) or 20 (ES pairs) so a 2000-evaluation
@@ -75,7 +77,7 @@ OPTIONS_LQR: dict[str, dict[str, Any]] = {
 
 #: ``callback(terrain, optimizer, seed, iteration, candidates [N, *shape], returns [N], state)``
 #: after every told batch of every run (the hook logging attaches to).
-RaceCallback = Callable[[str, str, int, int, Tensor, Tensor, dict[str, Tensor]], None]
+RaceCallback = Callable[[str, str, int, int, "Tensor", "Tensor", "dict[str, Tensor]"], None]
 
 
 def run_budget(
@@ -91,6 +93,8 @@ def run_budget(
     ``first_hit`` is the number of evaluations after which the best-so-far candidate first did
     (None if never). Returns the evaluations spent, ``first_hit``, and the best-so-far.
     """
+    import torch
+
     spent, iteration, best, best_hit, first_hit = 0, 0, -math.inf, False, None
     best_candidate: Tensor | None = None
     while True:
@@ -129,6 +133,8 @@ def race(
     progress: tqdm | None = None,
 ) -> dict[str, Any]:
     """Every optimizer in ``names`` on ``terrain`` for ``seeds`` seeds; per-run records and a summary per optimizer."""
+    import planner
+
     runs: list[dict[str, Any]] = []
     for name in names:
         for seed in range(seeds):
@@ -183,6 +189,9 @@ def race(
 def lqr_race(names: list[str], seeds: int, budget: int, horizon: int, tolerance: float = 0.05,
              progress: tqdm | None = None) -> dict[str, Any]:
     """Evaluations each optimizer's best-so-far needs to come within ``tolerance`` of the LQR optimum's cost."""
+    import planner
+    from world_model.toy import LinearQuadratic
+
     world = LinearQuadratic()
     runs: list[dict[str, Any]] = []
     for seed in range(seeds):
@@ -238,7 +247,8 @@ def lqr_table(result: dict[str, Any], seeds: int) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = _cli.ArgumentParser(prog="race.py", description=__doc__.splitlines()[0])
-    parser.add_argument("--terrain", default="all", help=f"one of {', '.join(TERRAINS)}, or all (default)")
+    parser.add_argument("--terrain", default="all", help="one of world_model.terrains' (bowl, traps, ...), or all "
+                        "(default)")
     parser.add_argument("--seeds", type=_cli.positive_int, default=10, help="seeds per optimizer (default 10)")
     parser.add_argument("--budget", type=_cli.positive_int, default=None,
                         help="evaluations per run (default 2000 on terrains, 5000 with --lqr)")
@@ -249,6 +259,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="folder for results.json and recording.rrd (default: print only)")
     _recording.add_rerun_args(parser)
     args = parser.parse_args(argv)
+    import torch
+    from tqdm import tqdm
+
+    import planner
+    from world_model.terrains import TERRAINS
+
     # Batches here are tiny: intra-op threads only add synchronization (a reduction over 5 numbers
     # took ~3 ms with 2 threads on the project's machines, 16 µs with one).
     torch.set_num_threads(1)

@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             model, spec = load_model(args.model, expect_task=None, device=args.device)
         except CheckpointError as e:
-            raise UsageError(f"--model: {e}") from None
+            raise _cli.checkpoint_error(e, args.model) from None
         if args.task is None:
             args.task = spec.task
     try:
@@ -135,7 +135,6 @@ def main(argv: list[str] | None = None) -> int:
             f"but --task {env.task} gives {list(env.obs_shape)}"
         )
     mpc, settings = build_planner(args, tuple(env.action_shape), env.action_low, env.action_high)
-    out = _cli.prepare_out(out, markers=(RESULTS,))
 
     from world_model.agent import LatentAgent, SimulatorAgent
 
@@ -152,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError(f"{flag}: {e}") from None
         settings[flag[2:].replace("-", "_")] = str(args.policy or args.policy_prior)
         args.optimizer = "policy" if args.policy is not None else args.optimizer
+    out = _cli.prepare_out(out, markers=(RESULTS,))  # only now: every input above is checked
     results: dict[str, Any] = {
         "task": env.task, "optimizer": args.optimizer, "settings": settings, "model": args.model, "seed": args.seed,
         "action_repeat": repeat, "episode_steps": args.episode_steps,

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import _cli  # first: puts the project root on sys.path
-from _cli import ArgumentParser, UsageError, run_main
+from _cli import ArgumentParser, RunError, UsageError, run_main
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -60,6 +60,9 @@ def load_run(path: Path) -> tuple[str, Any]:
     if (path / "results.json").exists():
         try:
             results = json.loads((path / "results.json").read_text())
+        except (OSError, UnicodeDecodeError, ValueError) as e:  # there, but cut short or damaged
+            raise RunError(f"{path / 'results.json'}: not a results file, unreadable ({e})") from None
+        try:
             if not results["returns"]:
                 raise ValueError("no episodes")
             return "results", results
@@ -153,6 +156,7 @@ def plot(path: Path, results: list[dict[str, Any]], curves: list[tuple[str, list
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     loaded = [load_run(p) for p in args.runs]
+    out = _cli.prepare_out(args.out) if args.out is not None else None
     results = summarize_results([x for kind, x in loaded if kind == "results"])
     curve_runs = []
     for path, (kind, rows) in zip(args.runs, loaded, strict=True):
@@ -163,8 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     curves = summarize_curves(curve_runs, args.budgets)
     text = markdown(results, curves)
     print(text)
-    if args.out is not None:
-        out = _cli.prepare_out(args.out)
+    if out is not None:
         _cli.atomic_write_text(out / "summary.md", text + "\n")
         _cli.atomic_write_json(out / "summary.json", {"results": results, "curves": curves})
         plot(out / "summary.png", results, curve_runs)

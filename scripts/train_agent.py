@@ -139,6 +139,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.device == "cuda" and not torch.cuda.is_available():
         raise UsageError("--device cuda: no CUDA device is available here; use --device cpu")
     device = torch.device(args.device)
+    plan_preset = PLAN_PRESETS[args.preset]
+    try:  # before building the environment: a misspelled optimizer is refused at once
+        plan_options = options_for(args.optimizer, plan_preset)
+    except ValueError as e:
+        raise UsageError(f"--optimizer: {e}") from None
     try:
         env = make_env(args.task, seed=args.seed, pixels=args.pixels, episode_steps=args.episode_steps)
     except UnknownTaskError as e:
@@ -148,11 +153,6 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         raise UsageError(str(e)) from None
     repeat, S, C = env.action_repeat, args.seed_episodes, args.updates_per_episode
-    plan_preset = PLAN_PRESETS[args.preset]
-    try:
-        plan_options = options_for(args.optimizer, plan_preset)
-    except ValueError as e:
-        raise UsageError(f"--optimizer: {e}") from None
     model_config, config = PRESETS[args.preset]
     if env.max_decisions + 1 < config.length:
         raise UsageError(f"--episode-steps {args.episode_steps} gives {env.max_decisions} decisions per episode; "
@@ -164,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     except MetaMismatchError as e:
         raise UsageError(f"--out {out}: {e}") from None
     except DatasetError as e:
-        raise RunError(str(e)) from None
+        raise _cli.dataset_error(e, out / "data", "--out") from None
     spec = ModelSpec.from_meta(store.meta)
     ckpt = out / "latest.pt"
 

@@ -15,6 +15,7 @@ validation val_obs_mse, val_reward_mse (one step, from posterior states), val_re
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import time
@@ -74,6 +75,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="torch intra-op threads (default 1: on shared CPU cores two contending threads made these small "
         "recurrent updates 3-20x slower; 0: torch's choice)",
     )
+    p.add_argument(
+        "--on-nonfinite",
+        choices=("stop", "skip"),
+        default=None,
+        help="a batch whose loss or gradient is NaN/inf: stop, keeping the last good checkpoint (default), "
+        "or skip it and count it (metrics' 'skipped')",
+    )
     _recording.add_rerun_args(p)
     return p.parse_args(argv)
 
@@ -89,7 +97,7 @@ def open_store(path: Path) -> Any:
     try:
         store = EpisodeStore.open(path)
     except DatasetError as e:
-        raise UsageError(f"--data: {e}") from None
+        raise _cli.dataset_error(e, path) from None
     if store.num_episodes < 2:
         raise UsageError(
             f"--data {path} holds {store.num_episodes} episode(s); training needs at least 2 (one is held out)"
@@ -233,6 +241,8 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
         truncate_metrics(out / METRICS, start)
         del payload
 
+    if args.on_nonfinite is not None:  # how to react, not what is learned: a resumed run may change it
+        config = dataclasses.replace(config, on_nonfinite=args.on_nonfinite)
     H = config.openloop_horizon
     if config.length <= H:
         raise UsageError(f"preset {preset}: sequences of {config.length} steps cannot hold the {H} open-loop steps")
@@ -298,7 +308,8 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
         except NonFiniteLossError as e:
             kept = f"kept the last good checkpoint {ckpt} (step {saved['step']})" if saved["step"] is not None else (
                 "no checkpoint had been written yet")  # fmt: skip
-            raise RunError(f"{e}; stopped, {kept}") from None
+            raise RunError(f"{e}; stopped, {kept}; check the data for absurd values, or resume with "
+                           f"--on-nonfinite skip") from None
     if result.stopped:
         if saved["step"] != result.step:
             save(result.step, result.skipped)

@@ -148,3 +148,12 @@ def test_bench_script_rejects_bad_arguments(args: list[str], needle: str) -> Non
 def test_bench_script_refuses_cuda_without_a_gpu() -> None:
     line = one_line_error(run_script("bench_planner", "--device", "cuda", timeout=120), 2, "bench_planner")
     assert "no CUDA device" in line
+
+
+def test_peak_tensor_memory_sees_a_temporary() -> None:
+    def burst() -> None:
+        x = torch.empty(2**20)  # 4 MiB, freed at once
+        del x
+        torch.empty(2**18)  # 1 MiB
+
+    assert 4.0 <= pb.peak_tensor_memory(burst)["peak_tensor_mib"] < 6.0

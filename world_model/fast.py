@@ -157,6 +157,11 @@ def fused_weights(model: RSSM) -> FusedRSSM:
     return fused
 
 
+def clear_caches(model: RSSM) -> None:
+    """Forget ``model``'s cached fused weights and scratch buffers (they are rebuilt on the next use)."""
+    _CACHE.pop(model, None)
+
+
 def draw_noise(
     batch: int, horizon: int, stoch: int, sample: bool, generator: torch.Generator | None, device: torch.device
 ) -> Tensor | None:

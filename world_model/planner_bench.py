@@ -20,12 +20,10 @@ other processes hold the core); with several threads only wall time is meaningfu
 from __future__ import annotations
 
 import math
-import re
 import statistics
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -151,32 +149,31 @@ def _sync(device: str | torch.device) -> None:
 
 
 # ----------------------------------------------------------------------------- memory
-def _status_kb(field: str) -> int | None:
-    try:
-        text = Path("/proc/self/status").read_text()
-    except OSError:
-        return None
-    match = re.search(rf"{field}:\s+(\d+)", text)
-    return int(match.group(1)) if match else None
+def peak_tensor_memory(fn: Callable[[], object]) -> dict[str, float | str]:
+    """Peak bytes of live torch tensors allocated while ``fn`` runs (MiB), from torch.profiler's memory events.
 
-
-def peak_rss_increase(fn: Callable[[], object]) -> dict[str, float | str | None]:
-    """Peak resident memory while ``fn`` runs, above the resident memory before it (MiB).
-
-    Resets the kernel's high-water mark (``/proc/self/clear_refs`` ← 5) first, then reads ``VmHWM``;
-    where that is not possible reports None with the reason.
+    Every allocation and free is attributed to the innermost op (its self memory) or to a ``[memory]``
+    event; their running sum in time order is the live total, its maximum the peak. Tensors alive before
+    ``fn`` (weights, caches already built) are not counted; clear caches first to include them.
     """
-    try:
-        Path("/proc/self/clear_refs").write_text("5")
-    except OSError as e:
-        return {"peak_rss_increase_mib": None, "method": f"unavailable ({e.strerror})"}
-    before = _status_kb("VmRSS")
-    fn()
-    peak = _status_kb("VmHWM")
-    if before is None or peak is None:
-        return {"peak_rss_increase_mib": None, "method": "unavailable (no /proc/self/status)"}
-    return {"peak_rss_increase_mib": (peak - before) / 1024, "peak_rss_mib": peak / 1024,
-            "method": "VmHWM after resetting it via /proc/self/clear_refs, minus VmRSS before"}  # fmt: skip
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
+        fn()
+    points = sorted((e.time_range.end, e.self_cpu_memory_usage) for e in prof.events() if e.self_cpu_memory_usage)
+    live = peak = 0
+    for _, delta in points:
+        live += delta
+        peak = max(peak, live)
+    return {"peak_tensor_mib": peak / 2**20, "method": "torch.profiler(profile_memory=True): max running sum of "
+            "tensor allocations minus frees during one decision, caches cleared first"}  # fmt: skip
+
+
+def process_max_rss_mib() -> float:
+    """The process's peak resident memory so far (``resource.getrusage`` ru_maxrss), MiB."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 # ----------------------------------------------------------------------------- contenders
