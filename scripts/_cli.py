@@ -8,6 +8,7 @@ other failures, 130 after Ctrl-C.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -60,13 +61,13 @@ def run_main(main: Callable[[list[str] | None], int | None], argv: list[str] | N
         code = main(argv)
     except UsageError as e:
         print(f"{prog}: error: {one_line(e)}", file=sys.stderr)
-        sys.exit(2)
+        _exit(2)
     except RunError as e:
         print(f"{prog}: error: {one_line(e)}", file=sys.stderr)
-        sys.exit(1)
+        _exit(1)
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
-        sys.exit(130)
+        _exit(130)
     except (RuntimeError, ImportError) as e:
         # `import mujoco` itself fails on a MUJOCO_GL it does not know (or a backend it cannot load),
         # wherever a module imports it: an environment problem, not a bug to show a traceback for.
@@ -75,8 +76,24 @@ def run_main(main: Callable[[list[str] | None], int | None], argv: list[str] | N
         print(f"{prog}: error: MuJoCo cannot start with MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r} "
               f"({one_line(e)}); use MUJOCO_GL=egl (Mesa or a GPU), osmesa, or off when no frames are needed",
               file=sys.stderr)  # fmt: skip
-        sys.exit(1)
-    sys.exit(code or 0)
+        _exit(1)
+    _exit(code or 0)
+
+
+def _exit(code: int) -> None:
+    """``sys.exit(code)``, with Ctrl-C during the interpreter's shutdown (freeing torch, joining
+    threads) ending the process at once with the same code instead of a traceback or a death by
+    SIGINT: the work is done and every file is closed by then."""
+    import signal
+
+    def now(signum: int, frame: object) -> None:
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):  # a flush interrupted mid-write loses its text, not the exit
+                stream.flush()
+        os._exit(code)
+
+    signal.signal(signal.SIGINT, now)
+    sys.exit(code)
 
 
 def positive_int(text: str) -> int:

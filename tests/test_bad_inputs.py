@@ -16,6 +16,7 @@ and a path in ``/proc`` (mkdir fails there even for root).
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -64,7 +65,8 @@ CASES: list[Case] = [
          "argument --episodes: expected a positive integer, got -3"),
     case("collect_data", "--task cartpole-swingup --episodes 1 --episode-steps 50 --out {new}", 2,
          "--episode-steps 50 must be a multiple of the action repeat 8 (e.g. 48 or 56)"),
-    case("collect_data", "--task cartpole-swingup --episodes 1 --out {file}", 2, "--out {file} exists and is not a folder"),
+    case("collect_data", "--task cartpole-swingup --episodes 1 --out {file}", 2,
+         "--out {file} exists and is not a folder"),
     case("collect_data", "--task cartpole-swingup --episodes 1 --out {file}/out", 2,
          "--out {file}/out is not writable (Not a directory)"),
     case("collect_data", "--task cartpole-swingup --episodes 1 --out /proc/latent-mpc-out", 2,
@@ -82,12 +84,15 @@ CASES: list[Case] = [
     case("collect_data", "--task cartpole-swingup --episodes 1 --episode-steps 16 --pixels --out {new}", 1,
          "MUJOCO_GL='bogus'", MUJOCO_GL="bogus"),
     # ------------------------------------------------------------------ train_model
-    case("train_model", "--data {data} --out {new} --steps 0", 2, "argument --steps: expected a positive integer, got 0"),
+    case("train_model", "--data {data} --out {new} --steps 0", 2,
+         "argument --steps: expected a positive integer, got 0"),
     case("train_model", "--data {data} --out {new} --steps -2", 2, "argument --steps: expected a positive integer"),
     case("train_model", "--data {missing} --out {new} --steps 2", 2, "--data {missing} does not exist"),
-    case("train_model", "--data {empty} --out {new} --steps 2", 2, "{empty}: empty folder, not a dataset (no meta.json)"),
+    case("train_model", "--data {empty} --out {new} --steps 2", 2,
+         "{empty}: empty folder, not a dataset (no meta.json)"),
     case("train_model", "--data {file} --out {new} --steps 2", 2, "--data {file} is a file, expected a dataset folder"),
-    case("train_model", f"--data {{truncated}} --out {{new}} {TM}", 1, "unreadable or corrupt episode file (BadZipFile"),
+    case("train_model", f"--data {{truncated}} --out {{new}} {TM}", 1,
+         "unreadable or corrupt episode file (BadZipFile"),
     case("train_model", f"--data {{tampered}} --out {{new}} {TM}", 1, "Bad CRC-32"),
     case("train_model", f"--data {{foreign}} --out {{new}} {TM}", 1, "episode-000003-20.npz: unreadable or corrupt"),
     case("train_model", f"--data {{data}} --out {{file}}/out {TM}", 2, "--out {file}/out is not writable"),
@@ -111,7 +116,8 @@ CASES: list[Case] = [
          "argument --population: expected a positive integer, got -5"),
     case("run_mpc", f"--task cartpole-swingup --model sim --population 10 --elites 20 {MPC}", 2,
          "elites (20) must not exceed population (10)"),
-    case("run_mpc", f"--task cartpole-swingup --model sim --noise nan {MPC}", 2, "--noise must be a finite number >= 0"),
+    case("run_mpc", f"--task cartpole-swingup --model sim --noise nan {MPC}", 2,
+         "--noise must be a finite number >= 0"),
     case("run_mpc", "--task cartpole-swingup --model sim --rerun off --episodes 1 --out {file}/out", 2,
          "--out {file}/out is not writable (Not a directory)"),
     case("run_mpc", f"--model {{missing}} {MPC}", 2, "no such folder; give 'sim' or a train-model OUT folder"),
@@ -178,7 +184,7 @@ CASES: list[Case] = [
     case("summarize", "{empty}", 2, "{empty}: holds neither results.json nor curve.csv"),
     case("summarize", "{badres}", 1, "{badres}/results.json: not a results file"),
     case("summarize", "{empty} --budgets abc", 2, "--budgets: expected comma-separated integers, got 'abc'"),
-    case("summarize", "{badres} --out {file}/out", 2, "--out {file}/out is not writable"),
+    case("summarize", "{goodres} --out {file}/out", 2, "--out {file}/out is not writable"),
     case("view_run", "{missing}", 2, "{missing}: no such recording file"),
     case("view_run", "{file}", 2, "{file}: not a rerun recording (.rrd files start with RRF2)"),
     case("view_run", "{file} --size 12x", 2, "--size must be WIDTHxHEIGHT like 1280x720, got '12x'"),
@@ -230,8 +236,11 @@ def build_inputs(root: Path) -> dict[str, str]:
     shutil.copytree(root / "balance", root / "agent_balance" / "data")  # an online-loop run of another task
     (root / "badres").mkdir()
     (root / "badres" / "results.json").write_text('{"returns": [')  # cut short
+    (root / "goodres").mkdir()
+    (root / "goodres" / "results.json").write_text(json.dumps(
+        {"task": "cartpole-swingup", "optimizer": "cem", "model": "sim", "returns": [1.0], "ms_per_decision": 1.0}))
     names = ["data", "balance", "pixels", "empty", "file", "truncated", "tampered", "foreign", "model", "trunc_model",
-             "agent_balance", "badres"]
+             "agent_balance", "badres", "goodres"]
     return {**{n: str(root / n) for n in names}, "missing": str(root / "missing"), "new": str(root / "new")}
 
 

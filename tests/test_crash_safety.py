@@ -1,0 +1,356 @@
+"""Crash safety, by killing real processes: collect-data, train-model and the online loop (train_agent).
+
+``kill_loop`` starts a script as a subprocess (always the command a user would rerun after a crash:
+collect-data appends, the others ``--resume``), waits until it has started writing (any file in its
+folder changes), lets it run a random extra moment (seeded), and sends SIGKILL — or SIGINT, after
+which the process must exit with 130 within seconds and without a traceback. After every signal it
+checks what is on disk: every episode file loads and validates, meta.json is intact, the newest
+checkpoint loads, and the counters (episodes, env steps, model steps, curve rows) never go backwards
+and agree with each other. Then the resumed run finishes, and its result must be bit-identical to an
+uninterrupted run's: nothing lost, nothing counted twice.
+
+The default run does a few signals per script; ``pytest -m stress tests/test_crash_safety.py`` does
+20 SIGKILLs and 5 SIGINTs per script (a few minutes) and prints how many each survived.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import random
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import ROOT
+
+from data.store import EpisodeStore
+from world_model.checkpoint import load_model, read_checkpoint
+
+CARTPOLE = ["--task", "cartpole-swingup"]
+
+
+# ---------------------------------------------------------------------------------------------- harness
+
+
+@dataclass
+class Target:
+    """One script under the kill loop."""
+
+    name: str
+    argv: list[str]
+    """Arguments of ``scripts/NAME.py``: the command that starts the run and continues it after a crash."""
+    folder: Path
+    """Where it writes (watched for the first sign of progress after each start)."""
+    check: Callable[[], dict[str, int]]
+    """Validate everything on disk (raise on damage) and return the counters, which must never decrease."""
+    writes: int
+    """After each start, wait for 1..writes changes to the folder (seeded) ..."""
+    span: float
+    """... then up to this many seconds more (uniform) before the signal."""
+    after_sigint: Callable[[dict[str, int]], None] = lambda counters: None
+    """Extra checks once a SIGINT'd process has exited (that it saved what it could)."""
+
+
+@dataclass
+class Report:
+    signals: list[str] = field(default_factory=list)
+    counters: list[dict[str, int]] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def summary(self, name: str) -> str:
+        kills, ints = self.signals.count("SIGKILL"), self.signals.count("SIGINT")
+        last = self.counters[-1] if self.counters else {}
+        return f"{name}: survived {kills} SIGKILL + {ints} SIGINT with zero loss in {self.seconds:.0f} s; last {last}"
+
+
+def fingerprint(folder: Path) -> set[tuple[str, int, int]]:
+    if not folder.exists():
+        return set()
+    return {(str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in folder.rglob("*") if p.is_file()}
+
+
+def kill_loop(target: Target, kills: int, interrupts: int, seed: int, limit_s: float) -> Report:
+    """Start, signal, check, repeat: ``kills`` SIGKILLs and ``interrupts`` SIGINTs in a seeded order.
+
+    Stops early when the run finishes on its own or after ``limit_s`` seconds.
+    """
+    rng = random.Random(seed)
+    plan = ["SIGKILL"] * kills + ["SIGINT"] * interrupts
+    rng.shuffle(plan)
+    report, start = Report(), time.monotonic()
+    previous = target.check()
+    log = target.folder.parent / f"{target.name}-stderr.log"
+    for sig in plan:
+        if time.monotonic() - start > limit_s:
+            break
+        before = fingerprint(target.folder)
+        with open(log, "w") as err:
+            proc = subprocess.Popen([sys.executable, str(ROOT / "scripts" / f"{target.name}.py"), *target.argv],
+                                    cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err)
+        try:
+            # Mostly after the restarted run has written a random number of times (so signals land
+            # all along the run: mid-episode, mid-write, mid-update); one SIGKILL in five at any
+            # moment from the start (imports, opening the folder, fast-forwarding on resume).
+            early = sig == "SIGKILL" and rng.random() < 0.2
+            need, deadline = (0 if early else rng.randint(1, target.writes)), time.monotonic() + 120
+            while need and proc.poll() is None:
+                assert time.monotonic() < deadline, f"{target.name} made no progress in 120 s"
+                time.sleep(0.02)
+                now = fingerprint(target.folder)
+                if now != before:
+                    need, before = need - 1, now
+            time.sleep(rng.uniform(0, 2.0 if early else target.span))
+            if proc.poll() is not None:  # finished before the signal: the loop is over
+                assert proc.returncode == 0, log.read_text()[-2000:]
+                break
+            sent = time.monotonic()
+            proc.send_signal(signal.SIGKILL if sig == "SIGKILL" else signal.SIGINT)
+            code = proc.wait(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        stderr = log.read_text()
+        finished = code == 0  # the signal came as the finished run was shutting down
+        if sig == "SIGINT":
+            assert time.monotonic() - sent < 15, f"{target.name} took {time.monotonic() - sent:.1f} s to stop"
+            assert code in (130, 0), (code, stderr[-2000:])
+            assert "Traceback" not in stderr, stderr[-3000:]
+        else:
+            assert code in (-signal.SIGKILL, 0), (code, stderr[-2000:])
+        now = target.check()
+        if sig == "SIGINT":
+            target.after_sigint(now)
+        backwards = {k: (previous[k], v) for k, v in now.items() if v < previous.get(k, 0)}
+        assert not backwards, f"after {sig} #{len(report.signals) + 1}: counters went backwards {backwards}"
+        report.signals.append(sig)
+        report.counters.append(now)
+        previous = now
+        if finished:
+            break
+    report.seconds = time.monotonic() - start
+    return report
+
+
+def script(name: str, *args: object, timeout: float = 600) -> subprocess.CompletedProcess:
+    run = subprocess.run([sys.executable, str(ROOT / "scripts" / f"{name}.py"), *map(str, args)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=timeout)
+    assert run.returncode == 0, run.stderr[-3000:]
+    return run
+
+
+# ---------------------------------------------------------------------------------------------- checks on disk
+
+
+def check_dataset(root: Path, meta: dict[str, object]) -> dict[str, int]:
+    """Every episode loads and validates, indices are 0..n-1 (no gap, no duplicate), meta.json unchanged."""
+    if not (root / "meta.json").exists():  # killed before the dataset was created
+        assert not list(root.glob("episode-*")) if root.exists() else True
+        return {"episodes": 0, "env_steps": 0}
+    store = EpisodeStore.open(root)
+    n = store.verify()
+    assert store.indices() == list(range(n)), store.indices()
+    found = json.loads((root / "meta.json").read_text())
+    meta.setdefault("meta", found)
+    assert found == meta["meta"], "meta.json changed"
+    return {"episodes": n, "env_steps": store.num_env_steps}
+
+
+def check_checkpoint(out: Path) -> int:
+    """The newest checkpoint's step (0 if none yet), after loading it as a model."""
+    if not (out / "latest.pt").exists():
+        return 0
+    payload = read_checkpoint(out)
+    model, spec = load_model(out)
+    assert all(torch.isfinite(p).all() for p in model.state_dict().values())
+    return int(payload["step"])
+
+
+def metrics_steps(out: Path) -> list[int]:
+    """Steps logged in metrics.jsonl; only the last line may be cut short (a kill mid-append)."""
+    path = out / "metrics.jsonl"
+    if not path.exists():
+        return []
+    lines = path.read_text().split("\n")
+    steps = []
+    for i, line in enumerate(lines):
+        try:
+            steps.append(int(json.loads(line)["step"]))
+        except json.JSONDecodeError:
+            assert i == len(lines) - 1, f"metrics.jsonl line {i + 1} of {len(lines)} is broken: {line!r}"
+    assert steps == sorted(set(steps)), f"metrics steps repeat or go back: {steps}"
+    return steps
+
+
+def read_curve(out: Path) -> list[dict[str, str]]:
+    if not (out / "curve.csv").exists():
+        return []
+    with open(out / "curve.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def same_datasets(a: Path, b: Path) -> None:
+    sa, sb = EpisodeStore.open(a), EpisodeStore.open(b)
+    assert sa.indices() == sb.indices(), (sa.indices(), sb.indices())
+    for i in sa.indices():
+        ea, eb = sa.load(i), sb.load(i)
+        assert ea.keys() == eb.keys() and all(np.array_equal(ea[k], eb[k]) for k in ea), f"episode {i} differs"
+
+
+# ---------------------------------------------------------------------------------------------- collect-data
+
+
+def collect_target(folder: Path, span: float) -> Target:
+    out, meta = folder / "data", {}
+    return Target("collect_data", [*CARTPOLE, "--episode-steps", "400", "--episodes", "100000", "--out", str(out)],
+                  out, lambda: check_dataset(out, meta), writes=4, span=span)
+
+
+def crash_collect(tmp: Path, kills: int, interrupts: int, seed: int, limit_s: float) -> Report:
+    target = collect_target(tmp, span=0.3)
+    report = kill_loop(target, kills, interrupts, seed, limit_s)
+    n = target.check()["episodes"]
+    script("collect_data", *CARTPOLE, "--episode-steps", 400, "--episodes", 1, "--out", target.folder)
+    assert target.check()["episodes"] == n + 1
+    script("collect_data", *CARTPOLE, "--episode-steps", 400, "--episodes", n + 1, "--out", tmp / "whole")
+    same_datasets(target.folder, tmp / "whole")  # episode k is the same whatever run wrote it
+    return report
+
+
+def test_collect_data_survives_kills(tmp_path: Path) -> None:
+    report = crash_collect(tmp_path, kills=3, interrupts=1, seed=1, limit_s=30)
+    assert len(report.signals) >= 3, report.signals
+    print(report.summary("collect_data"))
+
+
+# ---------------------------------------------------------------------------------------------- train-model
+
+TRAIN = ["--eval-every", "5", "--checkpoint-every", "5", "--preset", "tiny", "--threads", "1", "--val-fraction",
+         "0.25", "--val-batches", "1", "--rerun", "off"]
+
+
+def train_target(data: Path, folder: Path, steps: int, span: float) -> Target:
+    out = folder / "model"
+
+    def check() -> dict[str, int]:
+        step = check_checkpoint(out)
+        metrics_steps(out)
+        return {"model_steps": step}
+
+    def after_sigint(counters: dict[str, int]) -> None:  # Ctrl-C saves the step it stopped at
+        assert counters["model_steps"] >= max(metrics_steps(out), default=0)
+
+    argv = ["--data", str(data), "--out", str(out), "--steps", str(steps), "--resume", *TRAIN]
+    return Target("train_model", argv, out, check, writes=6, span=span, after_sigint=after_sigint)
+
+
+def crash_train(data: Path, tmp: Path, steps: int, kills: int, interrupts: int, seed: int, limit_s: float) -> Report:
+    target = train_target(data, tmp, steps, span=0.3)
+    report = kill_loop(target, kills, interrupts, seed, limit_s)
+    script("train_model", *target.argv)
+    script("train_model", "--data", data, "--out", tmp / "whole", "--steps", steps, *TRAIN)
+    a, b = torch.load(tmp / "whole" / "latest.pt"), torch.load(target.folder / "latest.pt")
+    assert a["step"] == b["step"] == steps
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), f"{k} differs from the uninterrupted run"
+    for k, v in a["optimizer"]["state"].items():
+        assert all(torch.equal(v[s], b["optimizer"]["state"][k][s]) for s in v), f"Adam state {k} differs"
+    whole = (tmp / "whole" / "metrics.jsonl").read_text()
+    assert (target.folder / "metrics.jsonl").read_text() == whole  # every step logged once, same values
+    return report
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    data = tmp_path_factory.mktemp("crash") / "data"
+    script("collect_data", *CARTPOLE, "--episodes", 4, "--episode-steps", 160, "--out", data)
+    return data
+
+
+def test_train_model_survives_kills(dataset: Path, tmp_path: Path) -> None:
+    report = crash_train(dataset, tmp_path, steps=150, kills=3, interrupts=1, seed=2, limit_s=40)
+    assert len(report.signals) >= 3, report.signals
+    print(report.summary("train_model"))
+
+
+# ---------------------------------------------------------------------------------------------- the online loop
+
+S, C = 2, 8
+AGENT = [*CARTPOLE, "--episode-steps", "160", "--seed-episodes", str(S), "--updates-per-episode", str(C),
+         "--eval-every", "480", "--preset", "tiny", "--threads", "1", "--rerun", "off"]
+
+
+def agent_target(folder: Path, env_steps: int, span: float) -> Target:
+    out, meta = folder / "agent", {}
+
+    def check() -> dict[str, int]:
+        data = check_dataset(out / "data", meta)
+        step, n = check_checkpoint(out), data["episodes"]
+        # Planned episode j follows (j + 1)·C updates, saved before it is played; training never runs
+        # more than one block ahead of the data.
+        if n > S:
+            assert (n - S) * C <= step <= (n - S + 1) * C, (n, step)
+        else:
+            assert step <= (C if n == S else 0), (n, step)
+        rows = read_curve(out)
+        assert [int(r["episodes"]) for r in rows] == list(range(1, len(rows) + 1)), rows
+        assert len(rows) <= n, (len(rows), n)
+        return {**data, "model_steps": step, "curve_rows": len(rows)}
+
+    argv = [*AGENT, "--env-steps", str(env_steps), "--out", str(out), "--resume"]
+    return Target("train_agent", argv, out, check, writes=8, span=span)
+
+
+def crash_agent(tmp: Path, env_steps: int, kills: int, interrupts: int, seed: int, limit_s: float) -> Report:
+    target = agent_target(tmp, env_steps, span=1.0)
+    report = kill_loop(target, kills, interrupts, seed, limit_s)
+    script("train_agent", *target.argv)
+    target.check()
+    script("train_agent", *AGENT, "--env-steps", env_steps, "--out", tmp / "whole")
+    same_datasets(target.folder / "data", tmp / "whole" / "data")
+    strip = [{k: v for k, v in r.items() if k != "wall_s"} for r in read_curve(tmp / "whole")]
+    assert [{k: v for k, v in r.items() if k != "wall_s"} for r in read_curve(target.folder)] == strip
+    assert check_checkpoint(tmp / "whole") == check_checkpoint(target.folder)
+    return report
+
+
+def test_online_loop_survives_kills(tmp_path: Path) -> None:
+    report = crash_agent(tmp_path, env_steps=960, kills=2, interrupts=1, seed=3, limit_s=40)
+    assert len(report.signals) >= 2, report.signals
+    print(report.summary("train_agent"))
+
+
+# ---------------------------------------------------------------------------------------------- stress
+
+STRESS_KILLS, STRESS_INTERRUPTS = 20, 5
+
+
+@pytest.mark.stress
+def test_stress_collect_data(tmp_path: Path) -> None:
+    report = crash_collect(tmp_path, STRESS_KILLS, STRESS_INTERRUPTS, seed=11, limit_s=600)
+    print(report.summary("collect_data"))
+    assert len(report.signals) == STRESS_KILLS + STRESS_INTERRUPTS, report.signals
+
+
+@pytest.mark.stress
+def test_stress_train_model(dataset: Path, tmp_path: Path) -> None:
+    report = crash_train(dataset, tmp_path, steps=1500, kills=STRESS_KILLS, interrupts=STRESS_INTERRUPTS, seed=12,
+                         limit_s=900)
+    print(report.summary("train_model"))
+    assert len(report.signals) == STRESS_KILLS + STRESS_INTERRUPTS, report.signals
+
+
+@pytest.mark.stress
+def test_stress_online_loop(tmp_path: Path) -> None:
+    report = crash_agent(tmp_path, env_steps=160 * 30, kills=STRESS_KILLS, interrupts=STRESS_INTERRUPTS, seed=13,
+                         limit_s=900)
+    print(report.summary("train_agent"))
+    assert len(report.signals) == STRESS_KILLS + STRESS_INTERRUPTS, report.signals
