@@ -12,11 +12,18 @@ Between decisions each optimizer is warm-started by shifting its plan one step (
 or re-initialized (as PlaNet does). Re-initializing keeps the optimizer's random stream running,
 so successive decisions do not replay the same samples; ``reset()`` between episodes rewinds
 everything to the seeds, so an episode replays exactly.
+
+Non-finite returns (a diverged model, an unstable simulation) count as the worst in every
+optimizer. If a decision's whole search saw no finite return for an environment, its optimizer's
+solution means nothing: that environment executes its previous plan shifted one step (the middle of
+the bounds when there is none), its optimizer is re-initialized, and a RuntimeWarning is issued
+(once per controller).
 """
 
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -47,6 +54,9 @@ class Plan:
     """Iterations run."""
     time_ms: float
     """Wall time of the decision in milliseconds."""
+    fallback: Tensor | None = None
+    """``[E?]`` bool: True where no candidate had a finite return, so ``solution`` is the previous plan
+    shifted (or the bounds' middle) rather than the optimizer's."""
 
 
 class MPC:
@@ -111,6 +121,9 @@ class MPC:
             opt.reset()
         self.generator.manual_seed(self.seed)
         self.last_plan: Plan | None = None
+        self._previous: Tensor | None = None  # [E, H, A] the plans executed last decision
+        if not hasattr(self, "_warned"):
+            self._warned = False  # once per controller, not per episode
 
     def act(self, evaluator: object, callback: Callback | None = None) -> Tensor:
         """Plan every environment and return the first actions, ``[A]`` (one env) or ``[E, A]``.
@@ -122,6 +135,7 @@ class MPC:
         fn = evaluator.evaluate if hasattr(evaluator, "evaluate") else evaluator
         iterations = self.optimizers[0].iterations if self.iterations is None else self.iterations
         before = self.optimizers[0].evaluations
+        finite = torch.zeros(self.envs, dtype=torch.bool, device=self.generator.device)  # [E] any finite return?
         for i in range(iterations):
             asked = [opt.ask() for opt in self.optimizers]
             sizes = {c.shape[0] for c in asked}
@@ -134,11 +148,25 @@ class MPC:
                 raise ValueError(f"evaluator returned {list(returns.shape)} for candidates {list(candidates.shape)}, "
                                  f"expected {list(candidates.shape[:-2])}")
             rows = [returns] if self.envs == 1 else returns.unbind(0)
-            for opt, c, r in zip(self.optimizers, asked, rows, strict=True):
+            for e, (opt, c, r) in enumerate(zip(self.optimizers, asked, rows, strict=True)):
                 opt.tell(c, r)
+                finite[e] |= bool(torch.isfinite(r).any())
             if callback is not None:
                 callback(i, candidates, returns, self._states())
         solution = torch.stack([opt.solution() for opt in self.optimizers])  # [E, H, A]
+        fallback = ~finite
+        if fallback.any():
+            solution[fallback] = self._fallback_plans()[fallback]
+            if not self._warned:
+                self._warned = True
+                warnings.warn(
+                    f"MPC: no candidate had a finite return (NaN/inf from the model or the environment) for "
+                    f"environment(s) {fallback.nonzero().flatten().tolist()}; executing the previous plan "
+                    "shifted instead (warned once per controller)",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+        self._previous = solution.clone()
         action = solution[:, 0]
         if self.noise_std > 0:
             noise = torch.randn(action.shape, generator=self.generator, device=action.device) * self.noise_std
@@ -146,8 +174,8 @@ class MPC:
             action = torch.maximum(torch.minimum(action + noise, opt.high[0]), opt.low[0])
         best = torch.tensor([opt.best_return for opt in self.optimizers])
         evaluations = self.optimizers[0].evaluations - before
-        for opt in self.optimizers:
-            if self.warm_start:
+        for e, opt in enumerate(self.optimizers):
+            if self.warm_start and not fallback[e]:
                 opt.shift(1)
             else:
                 stream = opt.generator.get_state()
@@ -161,8 +189,18 @@ class MPC:
             evaluations=evaluations,
             iterations=iterations,
             time_ms=(time.perf_counter() - start) * 1000,
+            fallback=squeeze(fallback),
         )
         return squeeze(action)
+
+    def _fallback_plans(self) -> Tensor:
+        """``[E, H, A]``: last decision's plans shifted one step (end padded with the bounds' middle), or
+        the middle of the bounds at an episode's first decision."""
+        opt = self.optimizers[0]
+        center = opt.center.expand(self.envs, *opt.shape).clone()
+        if self._previous is None:
+            return center
+        return torch.cat([self._previous[:, 1:], center[:, -1:]], dim=1)
 
     def _states(self) -> dict[str, Tensor]:
         if self.envs == 1:

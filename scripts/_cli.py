@@ -172,6 +172,54 @@ def prepare_out(out: Path, *, resume: bool = False, markers: tuple[str, ...] = (
     return out
 
 
+def check_out(out: Path | None) -> None:
+    """Refuse an ``--out`` that can never be created or written, before any slow setup; creates nothing.
+
+    ``prepare_out`` (which creates the folder) still runs once every input is checked; this only makes
+    the plain mistakes (a file, a path under a file, a read-only place) fail at once.
+    """
+    if out is None:
+        return
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} exists and is not a folder")
+    existing = out
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise UsageError(f"--out {out} is not writable (Not a directory: {existing} is a file)")
+    if not os.access(existing, os.W_OK):
+        raise UsageError(f"--out {out} is not writable (Permission denied on {existing})")
+
+
+def check_task(task: str | None) -> None:
+    """Refuse an unknown ``--task`` before torch is imported (seconds) or an environment is built."""
+    if task is None:
+        return
+    from data.envs import RenderError, UnknownTaskError, default_action_repeat
+
+    try:
+        default_action_repeat(task)
+    except UnknownTaskError as e:
+        raise UsageError(f"--task: {e}") from None
+    except RenderError as e:  # dm_control's import sets up the GL backend
+        raise RunError(str(e)) from None
+
+
+def seed_globals(seed: int) -> None:
+    """Seed Python's, numpy's and torch's global generators: checkpoints capture all three, so an
+    unseeded one would make two identical runs write different files (and a library drawing from
+    one would make them differ for real)."""
+    import random
+
+    import numpy as np
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
 def dataset_error(e: Exception, root: Path, flag: str = "--data") -> UsageError | RunError:
     """Sort a ``data.store.DatasetError`` about the folder ``root`` the user named with ``flag``.
 

@@ -32,8 +32,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    if args.out.exists() and not args.out.is_dir():
-        raise UsageError(f"--out {args.out} exists and is not a folder")
+    _cli.check_out(args.out)
 
     from data.envs import RenderError, UnknownTaskError, default_action_repeat, make_env
 

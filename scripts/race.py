@@ -259,6 +259,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="folder for results.json and recording.rrd (default: print only)")
     _recording.add_rerun_args(parser)
     args = parser.parse_args(argv)
+    _cli.check_out(args.out)
     import torch
     from tqdm import tqdm
 

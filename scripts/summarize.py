@@ -155,6 +155,7 @@ def plot(path: Path, results: list[dict[str, Any]], curves: list[tuple[str, list
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    _cli.check_out(args.out)
     loaded = [load_run(p) for p in args.runs]
     out = _cli.prepare_out(args.out) if args.out is not None else None
     results = summarize_results([x for kind, x in loaded if kind == "results"])

@@ -96,8 +96,8 @@ def write_curve(out: Path, rows: list[dict[str, Any]]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    if args.out.exists() and not args.out.is_dir():
-        raise UsageError(f"--out {args.out} exists and is not a folder")
+    _cli.check_out(args.out)
+    _cli.check_task(args.task)
 
     import numpy as np
     import torch
@@ -233,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
             last = dict(payload["extra"].get("last", {}))
             del payload
         else:
-            torch.manual_seed(args.seed)
+            _cli.seed_globals(args.seed)
             model = RSSM.from_config(model_config, spec.obs_kind, spec.obs_shape, spec.action_dim)
             if spec.obs_kind == "proprio":
                 mean, std = observation_stats([store.load(i)["obs"] for i in store.indices()[:S]])

@@ -138,6 +138,7 @@ def append_metrics(path: Path, record: dict[str, Any]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    _cli.check_out(args.out)
     store = open_store(args.data)
     out = prepare_out(args.out, resume=args.resume, markers=("latest.pt", METRICS))
     from data.store import DatasetError
@@ -203,7 +204,7 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
         seed = 0 if args.seed is None else args.seed
         model_config, config = PRESETS[preset]
         train_idx, val_idx = split(store.indices(), args.val_fraction)
-        torch.manual_seed(seed)
+        _cli.seed_globals(seed)
         model = RSSM.from_config(model_config, spec.obs_kind, spec.obs_shape, spec.action_dim)
         episodes = [store.load(i) for i in train_idx]
         reward_const = float(np.concatenate([ep["reward"] for ep in episodes]).mean())

@@ -147,6 +147,19 @@ def script(name: str, *args: object, timeout: float = 600) -> subprocess.Complet
     return run
 
 
+class Background:
+    """An uninterrupted reference run, started now and waited for later (it uses the core the kill loop
+    leaves idle while it waits for the signal's moment)."""
+
+    def __init__(self, name: str, *args: object) -> None:
+        self.proc = subprocess.Popen([sys.executable, str(ROOT / "scripts" / f"{name}.py"), *map(str, args)],
+                                     cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+    def wait(self) -> None:
+        _, err = self.proc.communicate(timeout=900)
+        assert self.proc.returncode == 0, err[-3000:]
+
+
 # ---------------------------------------------------------------------------------------------- checks on disk
 
 
@@ -218,9 +231,10 @@ def crash_collect(tmp: Path, kills: int, interrupts: int, seed: int, limit_s: fl
     target = collect_target(tmp, span=0.3)
     report = kill_loop(target, kills, interrupts, seed, limit_s)
     n = target.check()["episodes"]
+    whole = Background("collect_data", *CARTPOLE, "--episode-steps", 400, "--episodes", n + 1, "--out", tmp / "whole")
     script("collect_data", *CARTPOLE, "--episode-steps", 400, "--episodes", 1, "--out", target.folder)
     assert target.check()["episodes"] == n + 1
-    script("collect_data", *CARTPOLE, "--episode-steps", 400, "--episodes", n + 1, "--out", tmp / "whole")
+    whole.wait()
     same_datasets(target.folder, tmp / "whole")  # episode k is the same whatever run wrote it
     return report
 
@@ -254,9 +268,10 @@ def train_target(data: Path, folder: Path, steps: int, span: float) -> Target:
 
 def crash_train(data: Path, tmp: Path, steps: int, kills: int, interrupts: int, seed: int, limit_s: float) -> Report:
     target = train_target(data, tmp, steps, span=0.3)
+    whole = Background("train_model", "--data", data, "--out", tmp / "whole", "--steps", steps, *TRAIN)
     report = kill_loop(target, kills, interrupts, seed, limit_s)
     script("train_model", *target.argv)
-    script("train_model", "--data", data, "--out", tmp / "whole", "--steps", steps, *TRAIN)
+    whole.wait()
     a, b = torch.load(tmp / "whole" / "latest.pt"), torch.load(target.folder / "latest.pt")
     assert a["step"] == b["step"] == steps
     for k in a["model"]:
@@ -311,10 +326,11 @@ def agent_target(folder: Path, env_steps: int, span: float) -> Target:
 
 def crash_agent(tmp: Path, env_steps: int, kills: int, interrupts: int, seed: int, limit_s: float) -> Report:
     target = agent_target(tmp, env_steps, span=1.0)
+    whole = Background("train_agent", *AGENT, "--env-steps", env_steps, "--out", tmp / "whole")
     report = kill_loop(target, kills, interrupts, seed, limit_s)
     script("train_agent", *target.argv)
     target.check()
-    script("train_agent", *AGENT, "--env-steps", env_steps, "--out", tmp / "whole")
+    whole.wait()
     same_datasets(target.folder / "data", tmp / "whole" / "data")
     strip = [{k: v for k, v in r.items() if k != "wall_s"} for r in read_curve(tmp / "whole")]
     assert [{k: v for k, v in r.items() if k != "wall_s"} for r in read_curve(target.folder)] == strip

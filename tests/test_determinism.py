@@ -2,9 +2,10 @@
 
 Each test runs a script twice as separate processes — at the same time, so that one run cannot
 lean on state the other left behind and the pair costs one run's wall time — and compares what they
-wrote: dataset arrays, checkpoint tensors (model and Adam), results.json returns, curves (all but
-the wall-clock column), saved policies. A third run with another seed must differ, so a comparison
-that could never fail (say, of two empty files) would be caught.
+wrote: dataset arrays, checkpoint tensors (model, Adam, every RNG state), results.json returns,
+curves (all but the wall-clock column), saved policies. Where it is cheap, a run with another seed
+must differ; elsewhere the compared results are checked to be non-trivial, so a comparison that
+could never fail (say, of two empty files) would be caught.
 """
 
 from __future__ import annotations
@@ -92,34 +93,32 @@ def models(datasets: tuple[Path, Path, Path]) -> tuple[Path, Path, Path]:
     data = datasets[0]
     root = data.parent
     runs(("train_model", ["--data", data, "--out", root / "m1", *TRAIN]),
-         ("train_model", ["--data", data, "--out", root / "m2", *TRAIN]),
-         ("train_model", ["--data", data, "--out", root / "m3", *TRAIN, "--seed", 1]))
-    return root / "m1", root / "m2", root / "m3"
+         ("train_model", ["--data", data, "--out", root / "m2", *TRAIN]))
+    return root / "m1", root / "m2"
 
 
-def test_train_model_is_deterministic(models: tuple[Path, Path, Path]) -> None:
-    a, b, other = (torch.load(m / "latest.pt", weights_only=True) for m in models)
+def test_train_model_is_deterministic(models: tuple[Path, Path]) -> None:
+    a, b = (torch.load(m / "latest.pt", weights_only=True) for m in models)
     assert a["step"] == b["step"] == 12
     for key in ("model", "optimizer", "rng", "extra", "spec", "train_config", "model_config", "normalization"):
         assert same_tensors(a[key], b[key]), f"checkpoint {key!r} differs between identical runs"
     assert (models[0] / "metrics.jsonl").read_text() == (models[1] / "metrics.jsonl").read_text()
-    assert not same_tensors(a["model"], other["model"])
+    assert len(a["optimizer"]["state"]) > 0 and a["optimizer"]["state"][0]["step"] == 12  # it did train
 
 
-MPC = ["--optimizer", "cem", "--preset", "tiny", "--episodes", 2, "--episode-steps", 48, "--rerun", "off"]
+MPC = ["--optimizer", "cem", "--preset", "tiny", "--episodes", 2, "--episode-steps", 32, "--rerun", "off"]
 
 
-def test_run_mpc_sim_and_model_are_deterministic(models: tuple[Path, Path, Path], tmp_path: Path) -> None:
+def test_run_mpc_sim_and_model_are_deterministic(models: tuple[Path, Path], tmp_path: Path) -> None:
     sim = [*CARTPOLE, "--model", "sim", *MPC]
     model = ["--model", models[0], *MPC, "--particles", 2]
     runs(("run_mpc", [*sim, "--out", tmp_path / "s1"]), ("run_mpc", [*sim, "--out", tmp_path / "s2"]),
-         ("run_mpc", [*model, "--out", tmp_path / "m1"]), ("run_mpc", [*model, "--out", tmp_path / "m2"]),
-         ("run_mpc", [*model, "--seed", 1, "--out", tmp_path / "m3"]))
+         ("run_mpc", [*model, "--out", tmp_path / "m1"]), ("run_mpc", [*model, "--out", tmp_path / "m2"]))
     for x, y in (("s1", "s2"), ("m1", "m2")):
         rx, ry = results(tmp_path / x), results(tmp_path / y)
         assert len(rx["returns"]) == 2 and rx["returns"] == ry["returns"], (x, rx["returns"], ry["returns"])
-        assert rx["settings"] == ry["settings"] and rx["decisions"] == ry["decisions"]
-    assert results(tmp_path / "m1")["returns"] != results(tmp_path / "m3")["returns"]
+        assert rx["returns"][0] != rx["returns"][1]  # two different episodes, really planned
+        assert rx["settings"] == ry["settings"] and rx["decisions"] == ry["decisions"] == 8
 
 
 AGENT = [*CARTPOLE, "--episode-steps", 160, "--seed-episodes", 2, "--updates-per-episode", 4, "--eval-every", 480,
@@ -127,11 +126,10 @@ AGENT = [*CARTPOLE, "--episode-steps", 160, "--seed-episodes", 2, "--updates-per
 
 
 def test_train_agent_is_deterministic(tmp_path: Path) -> None:
-    runs(("train_agent", [*AGENT, "--out", tmp_path / "a"]), ("train_agent", [*AGENT, "--out", tmp_path / "b"]),
-         ("train_agent", [*AGENT, "--seed", 1, "--out", tmp_path / "c"]))
-    a, b, c = (curve(tmp_path / x) for x in "abc")
-    assert len(a) == 3 and a[-1]["eval_return"] != "" and a == b, (a, b)
-    assert a != c
+    runs(("train_agent", [*AGENT, "--out", tmp_path / "a"]), ("train_agent", [*AGENT, "--out", tmp_path / "b"]))
+    a, b = (curve(tmp_path / x) for x in "ab")
+    assert len(a) == 3 and a[-1]["eval_return"] != "" and a[-1]["loss"] != "" and a == b, (a, b)
+    assert len({row["train_return"] for row in a}) == 3  # three different episodes
     assert same_episodes(episodes(tmp_path / "a" / "data"), episodes(tmp_path / "b" / "data"))
     ka, kb = (torch.load(tmp_path / x / "latest.pt", weights_only=True) for x in "ab")
     assert ka["step"] == kb["step"] == 4 and same_tensors(ka["model"], kb["model"])
