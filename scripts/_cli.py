@@ -8,6 +8,7 @@ other failures, 130 after Ctrl-C.
 from __future__ import annotations
 
 import argparse
+import atexit
 import contextlib
 import json
 import os
@@ -93,6 +94,9 @@ def _exit(code: int) -> None:
         os._exit(code)
 
     signal.signal(signal.SIGINT, now)
+    # Late in its shutdown Python resets handlers it installed to the default (die by SIGINT), but
+    # leaves an ignored signal ignored: from the exit handlers on, Ctrl-C is ignored.
+    atexit.register(signal.signal, signal.SIGINT, signal.SIG_IGN)
     sys.exit(code)
 
 

@@ -63,10 +63,11 @@ from _cli import RunError, atomic_write_bytes, positive_float, positive_int
 MODES = ("save", "spawn", "off")
 LAYOUTS = ("mpc", "train", "agent", "race")
 RECORDING = "recording.rrd"
-#: Camera frames and full imagined/candidate detail every 10th decision: measured ~1.5% of plan
-#: time at PlaNet's N=1000, H=12, I=10 (rendering included) and ~5 MB per 1000 decisions (~20 MB
-#: with 64x64 imagined frames).
-DEFAULT_EVERY = 10
+#: Camera frames and full imagined/candidate detail every 50th decision. Measured on real run-mpc
+#: runs (learned cartpole model, cpu planner, ~100-150 ms per decision, interleaved runs on the busy
+#: 2-core machine): every 10th decision cost +13% plan time (145.7 vs 165.1 ms), every 50th was
+#: within the noise; ~1.6 MB per 1000 decisions at every 10th.
+DEFAULT_EVERY = 50
 #: Imagined rollouts drawn per heavy decision (the best candidates of the last iteration).
 DEFAULT_TOP = 16
 #: Heavy decisions are skipped while the recorder's own time exceeds this fraction of plan time.

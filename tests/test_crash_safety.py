@@ -366,7 +366,7 @@ def test_stress_train_model(dataset: Path, tmp_path: Path) -> None:
 
 @pytest.mark.stress
 def test_stress_online_loop(tmp_path: Path) -> None:
-    report = crash_agent(tmp_path, env_steps=160 * 30, kills=STRESS_KILLS, interrupts=STRESS_INTERRUPTS, seed=13,
+    report = crash_agent(tmp_path, env_steps=160 * 50, kills=STRESS_KILLS, interrupts=STRESS_INTERRUPTS, seed=13,
                          limit_s=900)
     print(report.summary("train_agent"))
     assert len(report.signals) == STRESS_KILLS + STRESS_INTERRUPTS, report.signals
