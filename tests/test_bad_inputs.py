@@ -293,6 +293,22 @@ def test_bad_input(c: Case, inputs: dict[str, str]) -> None:
     assert not changed, f"a refused run changed files under the inputs: {changed}"
 
 
+@pytest.mark.parametrize("error", ["RuntimeError('invalid value for environment variable MUJOCO_GL: bogus')",
+                                   "RuntimeError('a bug')"], ids=["mujoco-gl", "bug"])
+def test_run_main_reports_an_unusable_mujoco_in_one_line_but_not_bugs(error: str) -> None:
+    """`import mujoco` fails on a bad MUJOCO_GL wherever it first happens: one line, exit 1; other errors keep
+    their traceback."""
+    code = (f"import sys; sys.path.insert(0, {str(ROOT / 'scripts')!r}); sys.argv[0] = 'x.py'; import _cli\n"
+            f"def main(argv):\n    raise {error}\n_cli.run_main(main)")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 1
+    if "MUJOCO_GL" in error:
+        assert run.stderr.startswith("x.py: error: MuJoCo cannot start with MUJOCO_GL=") and "use MUJOCO_GL=egl" in (
+            run.stderr) and len(run.stderr.strip().splitlines()) == 1, run.stderr
+    else:
+        assert "Traceback" in run.stderr and "RuntimeError: a bug" in run.stderr
+
+
 def test_table_covers_every_script() -> None:
     scripts = {p.stem for p in (ROOT / "scripts").glob("*.py") if not p.stem.startswith("_")}
     assert scripts - {c.script for c in CASES} <= {"bench_planner"}, scripts - {c.script for c in CASES}

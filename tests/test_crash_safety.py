@@ -72,9 +72,16 @@ class Report:
 
 
 def fingerprint(folder: Path) -> set[tuple[str, int, int]]:
-    if not folder.exists():
-        return set()
-    return {(str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in folder.rglob("*") if p.is_file()}
+    """(path, size, mtime) of every file under ``folder``, hidden temp files included (the run's first sign)."""
+    found = set()
+    for p in folder.rglob("*") if folder.exists() else ():
+        try:
+            st = p.stat()
+        except FileNotFoundError:  # a temp file renamed or removed between listing and stat
+            continue
+        if not p.is_dir():
+            found.add((str(p), st.st_size, st.st_mtime_ns))
+    return found
 
 
 def kill_loop(target: Target, kills: int, interrupts: int, seed: int, limit_s: float) -> Report:
