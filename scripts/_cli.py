@@ -11,6 +11,7 @@ import argparse
 import atexit
 import contextlib
 import json
+import math
 import os
 import sys
 import tempfile
@@ -280,3 +281,18 @@ class StopFlag:
 
     def __call__(self) -> bool:
         return self.set
+
+
+def mean_stderr(values: list[float]) -> tuple[float, float | None]:
+    """Mean and standard error σ/√m of ``values`` (σ the sample standard deviation; None for one value)."""
+    m = len(values)
+    mean = sum(values) / m
+    if m < 2:
+        return mean, None
+    return mean, math.sqrt(sum((v - mean) ** 2 for v in values) / (m - 1) / m)
+
+
+def episode_summary(returns: list[float]) -> dict[str, float | None]:
+    """``{"mean", "stderr"}`` of per-episode returns, as results.json holds them."""
+    mean, stderr = mean_stderr([float(r) for r in returns])
+    return {"mean": mean, "stderr": stderr}

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import _cli  # first: sets MUJOCO_GL and puts the project root on sys.path
+import _recording
 from _cli import ArgumentParser, RunError, UsageError, nonnegative_int, positive_float, positive_int, run_main
 
 RESULTS = "results.json"
@@ -72,12 +73,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of starts, search and episodes (default 0)")
     p.add_argument("--threads", type=positive_int, default=1, help="torch and MuJoCo threads (default 1)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/policy-TASK-OPTIMIZER-TIME)")
-    try:
-        import _recording
-    except ImportError:  # the rerun module is optional
-        p.add_argument("--rerun", choices=("save", "spawn", "off"), default="save", help="recording (default save)")
-    else:
-        _recording.add_rerun_args(p)
+    _recording.add_rerun_args(p)
     args = p.parse_args(argv)
     if not (0.0 < args.discount <= 1.0):
         raise UsageError(f"--discount must be in (0, 1], got {args.discount}")
@@ -292,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
                 results["env_steps"] += repeat
             results["returns"].append(ret)
             rec.log_eval(results["env_steps"], ret)
-            results.update(summarize(results["returns"]), ms_per_decision=float(np.mean(ms)))
+            results.update(_cli.episode_summary(results["returns"]), ms_per_decision=float(np.mean(ms)))
             _cli.atomic_write_json(out / RESULTS, results)
     finally:
         rec.close()
@@ -353,25 +349,7 @@ def _latent_starts(model: Any, store: Any, m: int, seed: int) -> tuple[Any, list
 
 def _open_recording(args: argparse.Namespace, out: Path) -> Any:
     """The run's rerun recorder (generation stats as ``train/*``, real returns as ``eval_return``)."""
-    try:
-        import _recording
-    except ImportError:  # no rerun module: record nothing
-
-        class _Off:
-            def __getattr__(self, name: str) -> Any:
-                return lambda *a, **k: None
-
-        return _Off()
     return _recording.recording_from_args(args, out, "policy_search", layout="train")
-
-
-def summarize(returns: list[float]) -> dict[str, float | None]:
-    """Mean and standard error σ/√m (σ the sample standard deviation; None for one episode)."""
-    import numpy as np
-
-    r = np.asarray(returns, dtype=np.float64)
-    stderr = float(r.std(ddof=1) / math.sqrt(len(r))) if len(r) > 1 else None
-    return {"mean": float(r.mean()), "stderr": stderr}
 
 
 if __name__ == "__main__":

@@ -188,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
                                     plan_ms=f"{plan_ms[-1]:.0f}")
                 rec.log_eval(results["env_steps"], ret, name="episode_return")
                 results["returns"].append(ret)
-                results.update(summarize(results["returns"]), ms_per_decision=float(np.mean(plan_ms)))
+                results.update(_cli.episode_summary(results["returns"]), ms_per_decision=float(np.mean(plan_ms)))
                 _cli.atomic_write_json(out / RESULTS, results)
     finally:
         if hasattr(agent, "close"):
@@ -198,15 +198,6 @@ def main(argv: list[str] | None = None) -> int:
         f"over {args.episodes} episodes, {results['ms_per_decision']:.0f} ms/decision -> {out / RESULTS}"
     )
     return 0
-
-
-def summarize(returns: list[float]) -> dict[str, float | None]:
-    """Mean and standard error σ/√m (σ the sample standard deviation; None for one episode)."""
-    import numpy as np
-
-    r = np.asarray(returns, dtype=np.float64)
-    stderr = float(r.std(ddof=1) / math.sqrt(len(r))) if len(r) > 1 else None
-    return {"mean": float(r.mean()), "stderr": stderr}
 
 
 if __name__ == "__main__":

@@ -15,13 +15,12 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
 import _cli  # first: puts the project root on sys.path
-from _cli import ArgumentParser, RunError, UsageError, run_main
+from _cli import ArgumentParser, RunError, UsageError, mean_stderr, run_main
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -37,16 +36,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if not args.budgets or min(args.budgets) < 1:
         raise UsageError(f"--budgets: expected positive integers, got {args.budgets}")
     return args
-
-
-def mean_stderr(values: list[float]) -> tuple[float, float | None]:
-    """Mean and σ/√n (sample σ; None for one value)."""
-    n = len(values)
-    mean = sum(values) / n
-    if n < 2:
-        return mean, None
-    var = sum((v - mean) ** 2 for v in values) / (n - 1)
-    return mean, math.sqrt(var / n)
 
 
 def fmt(mean: float, stderr: float | None) -> str:
