@@ -18,7 +18,7 @@ fi
 OUT=runs/quickstart
 RESUME=()
 [ -e "$OUT/latest.pt" ] && RESUME=(--resume)
-python scripts/train_agent.py --task cartpole-swingup --env-steps "${ENV_STEPS:-30000}" --eval-every 10000 \
+python scripts/train_agent.py --task cartpole-swingup --env-steps "${ENV_STEPS:-20000}" --eval-every 5000 \
   --preset cpu --out "$OUT" "${RESUME[@]}"
 if [ ! -e "$OUT/eval/results.json" ]; then
   rm -rf "$OUT/eval"
