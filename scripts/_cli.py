@@ -296,3 +296,18 @@ def episode_summary(returns: list[float]) -> dict[str, float | None]:
     """``{"mean", "stderr"}`` of per-episode returns, as results.json holds them."""
     mean, stderr = mean_stderr([float(r) for r in returns])
     return {"mean": mean, "stderr": stderr}
+
+
+def build_env(task: str, **kwargs: Any) -> Any:
+    """``data.envs.make_env(task, **kwargs)`` with its errors as the scripts report them: an unknown
+    task or bad option is a usage error (exit 2), no renderer is a run error (exit 1)."""
+    from data.envs import RenderError, UnknownTaskError, make_env
+
+    try:
+        return make_env(task, **kwargs)
+    except UnknownTaskError as e:
+        raise UsageError(f"--task: {e}") from None
+    except RenderError as e:
+        raise RunError(str(e)) from None
+    except ValueError as e:
+        raise UsageError(str(e)) from None

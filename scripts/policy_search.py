@@ -148,7 +148,6 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     from tqdm import tqdm
 
-    from data.envs import RenderError, UnknownTaskError, default_action_repeat, make_env
     from planner.policies import make_policy, save_policy
     from planner.search import optimize
 
@@ -176,15 +175,9 @@ def main(argv: list[str] | None = None) -> int:
         if data is None:
             raise UsageError(f"--data: no dataset for --model {args.model} (it names {named!r}); pass --data DIR")
         store = _open_data(Path(data), spec, args.model)
-    try:
-        repeat = spec.action_repeat if spec is not None else (args.action_repeat or default_action_repeat(args.task))
-        env = make_env(args.task, seed=args.seed, action_repeat=repeat, episode_steps=args.episode_steps)
-    except UnknownTaskError as e:
-        raise UsageError(f"--task: {e}") from None
-    except RenderError as e:
-        raise RunError(str(e)) from None
-    except ValueError as e:
-        raise UsageError(str(e)) from None
+    repeat = spec.action_repeat if spec is not None else args.action_repeat  # None: PlaNet's default
+    env = _cli.build_env(args.task, seed=args.seed, action_repeat=repeat, episode_steps=args.episode_steps)
+    repeat = env.action_repeat
     if spec is not None and tuple(spec.obs_shape) != tuple(env.obs_shape):
         raise UsageError(f"--model {args.model} expects observations {list(spec.obs_shape)}, "
                          f"{env.task} gives {list(env.obs_shape)}")  # fmt: skip

@@ -20,7 +20,7 @@ from typing import Any
 
 import _cli  # first: sets MUJOCO_GL and puts the project root on sys.path
 import _recording
-from _cli import ArgumentParser, RunError, UsageError, nonnegative_int, positive_int, run_main
+from _cli import ArgumentParser, UsageError, nonnegative_int, positive_int, run_main
 
 PRESET_NAMES = ("planet", "cpu", "tiny")
 RESULTS = "results.json"
@@ -105,7 +105,6 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     from tqdm import tqdm
 
-    from data.envs import RenderError, UnknownTaskError, default_action_repeat, make_env
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -121,16 +120,10 @@ def main(argv: list[str] | None = None) -> int:
             raise _cli.checkpoint_error(e, args.model) from None
         if args.task is None:
             args.task = spec.task
-    try:
-        repeat = spec.action_repeat if spec is not None else (args.action_repeat or default_action_repeat(args.task))
-        env = make_env(args.task, seed=args.seed, action_repeat=repeat, pixels=spec is not None and
-                       spec.obs_kind == "pixels", episode_steps=args.episode_steps)
-    except UnknownTaskError as e:
-        raise UsageError(f"--task: {e}") from None
-    except RenderError as e:
-        raise RunError(str(e)) from None
-    except ValueError as e:
-        raise UsageError(str(e)) from None
+    repeat = spec.action_repeat if spec is not None else args.action_repeat  # None: PlaNet's default
+    env = _cli.build_env(args.task, seed=args.seed, action_repeat=repeat,
+                         pixels=spec is not None and spec.obs_kind == "pixels", episode_steps=args.episode_steps)
+    repeat = env.action_repeat
     if spec is not None and (spec.task != env.task or tuple(spec.obs_shape) != tuple(env.obs_shape)):
         raise UsageError(
             f"--model {args.model} was trained on {spec.task} with observations {list(spec.obs_shape)}, "

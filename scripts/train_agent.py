@@ -104,7 +104,6 @@ def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
     from data.collect import episode_seeds, random_policy, run_episode
-    from data.envs import RenderError, UnknownTaskError, make_env
     from data.sampler import SequenceSampler
     from data.store import DatasetError, DatasetMeta, EpisodeStore, MetaMismatchError
     from planner import make_optimizer
@@ -144,14 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         plan_options = options_for(args.optimizer, plan_preset)
     except ValueError as e:
         raise UsageError(f"--optimizer: {e}") from None
-    try:
-        env = make_env(args.task, seed=args.seed, pixels=args.pixels, episode_steps=args.episode_steps)
-    except UnknownTaskError as e:
-        raise UsageError(f"--task: {e}") from None
-    except RenderError as e:
-        raise RunError(str(e)) from None
-    except ValueError as e:
-        raise UsageError(str(e)) from None
+    env = _cli.build_env(args.task, seed=args.seed, pixels=args.pixels, episode_steps=args.episode_steps)
     repeat, S, C = env.action_repeat, args.seed_episodes, args.updates_per_episode
     model_config, config = PRESETS[args.preset]
     if env.max_decisions + 1 < config.length:
