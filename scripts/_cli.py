@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import atexit
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -132,6 +133,57 @@ def positive_float(text: str) -> float:
     if not (value > 0 and value != float("inf")):
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
     return value
+
+
+def unit_float(text: str) -> float:
+    """argparse type: a number in [0, 1]."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text}")
+    return value
+
+
+def nonnegative_float(text: str) -> float:
+    """argparse type: a finite float >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not (value >= 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text}")
+    return value
+
+
+# TrainConfig fields a user may set on the command line (one flag per field, same name).
+TRAIN_FLAGS: tuple[tuple[str, Callable[[str], Any], str], ...] = (
+    ("batch", positive_int, "sequences per batch (B)"),
+    ("length", positive_int, "steps per sequence (L)"),
+    ("free_nats", nonnegative_float, "KL below this is not penalized"),
+    ("kl_balance", unit_float, "share of the KL gradient that trains the prior (0.5: PlaNet's plain KL)"),
+)
+
+
+def add_train_config_args(p: argparse.ArgumentParser) -> None:
+    """``--batch --length --free-nats --kl-balance``: override the preset's TrainConfig fields."""
+    g = p.add_argument_group("training (default: the preset's)")
+    for name, kind, text in TRAIN_FLAGS:
+        g.add_argument("--" + name.replace("_", "-"), type=kind, default=None, help=text)
+
+
+def train_config_from_args(args: argparse.Namespace, config: Any, resumed_from: Path | None = None) -> Any:
+    """``config`` with the given flags applied; resuming (``resumed_from``), a flag that differs is refused."""
+    given = {name: getattr(args, name) for name, _, _ in TRAIN_FLAGS if getattr(args, name) is not None}
+    if resumed_from is not None:
+        for name, value in given.items():
+            if value != getattr(config, name):
+                flag = "--" + name.replace("_", "-")
+                raise UsageError(f"{flag} {value} differs from the run in {resumed_from} "
+                                 f"({getattr(config, name)}); drop it to resume")
+        return config
+    return dataclasses.replace(config, **given)
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:

@@ -50,6 +50,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="torch CPU threads (default torch's; 1 is robust on a busy machine)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where to train and plan")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    _cli.add_train_config_args(p)
     _recording.add_rerun_args(p)
     args = p.parse_args(argv)
     if not (math.isfinite(args.noise) and args.noise >= 0):
@@ -146,6 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     env = _cli.build_env(args.task, seed=args.seed, pixels=args.pixels, episode_steps=args.episode_steps)
     repeat, S, C = env.action_repeat, args.seed_episodes, args.updates_per_episode
     model_config, config = PRESETS[args.preset]
+    config = _cli.train_config_from_args(args, config)
     if env.max_decisions + 1 < config.length:
         raise UsageError(f"--episode-steps {args.episode_steps} gives {env.max_decisions} decisions per episode; "
                          f"preset {args.preset} trains on sequences of {config.length} rows, so give at least "
@@ -215,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise UsageError(f"--preset {args.preset} differs from the run in {out} "
                                  f"({payload['extra'].get('preset')}); resume with the same preset")
             model, model_config, _ = build_model(payload, ckpt)
-            config = TrainConfig(**payload["train_config"])
+            config = _cli.train_config_from_args(args, TrainConfig(**payload["train_config"]), resumed_from=out)
             model.to(device)
             adam = make_adam(model, config)
             adam.load_state_dict(payload["optimizer"])

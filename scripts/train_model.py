@@ -51,6 +51,11 @@ def fraction(text: str) -> float:
     return value
 
 
+# What train_model's checkpoints carry in ``extra`` to be resumed.
+RUN_KEYS = ("preset", "seed", "device", "block", "reward_const", "train_episodes", "val_episodes", "val_batches",
+            "skipped")
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", required=True, type=Path, help="dataset folder (collect_data.py's --out)")
@@ -66,6 +71,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--checkpoint-every", type=positive_int, default=1000, help="steps between checkpoints (default 1000)"
     )
+    _cli.add_train_config_args(p)
     p.add_argument("--val-fraction", type=fraction, default=0.1, help="episodes held out, last ones (default 0.1)")
     p.add_argument("--val-batches", type=positive_int, default=4, help="fixed validation batches (default 4)")
     p.add_argument(
@@ -203,6 +209,7 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
         preset = args.preset or "cpu"
         seed = 0 if args.seed is None else args.seed
         model_config, config = PRESETS[preset]
+        config = _cli.train_config_from_args(args, config)
         train_idx, val_idx = split(store.indices(), args.val_fraction)
         _cli.seed_globals(seed)
         model = RSSM.from_config(model_config, spec.obs_kind, spec.obs_shape, spec.action_dim)
@@ -220,6 +227,10 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
         truncate_metrics(out / METRICS, 0)
     else:
         extra = payload["extra"]
+        lacking = [k for k in RUN_KEYS if k not in extra]
+        if lacking:  # e.g. train_agent's checkpoint: a model, but not a train_model run to continue
+            raise UsageError(f"--out {out}: latest.pt was not written by train_model (it lacks {', '.join(lacking)}); "
+                             "train into a new --out")
         preset, seed = extra["preset"], extra["seed"]
         for flag, given, saved in (("--preset", args.preset, preset), ("--seed", args.seed, seed)):
             if given is not None and given != saved:
@@ -231,7 +242,7 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
         if missing:
             raise UsageError(f"--data {args.data} lacks episodes {missing[:5]} the run in {out} was trained on")
         model, model_config, _ = build_model(payload, ckpt)
-        config = TrainConfig(**payload["train_config"])
+        config = _cli.train_config_from_args(args, TrainConfig(**payload["train_config"]), resumed_from=out)
         model.to(device)
         optimizer = make_adam(model, config)
         optimizer.load_state_dict(payload["optimizer"])
@@ -246,7 +257,8 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
         config = dataclasses.replace(config, on_nonfinite=args.on_nonfinite)
     H = config.openloop_horizon
     if config.length <= H:
-        raise UsageError(f"preset {preset}: sequences of {config.length} steps cannot hold the {H} open-loop steps")
+        raise UsageError(f"--length {config.length} (preset {preset}): sequences must be longer than the {H} "
+                         f"open-loop validation steps; give at least {H + 1}")
     try:
         sampler = SequenceSampler(store, config.batch, config.length, seed=seed, episodes=train_idx)
         val_sampler = SequenceSampler(store, config.batch, config.length, seed=seed + 1, episodes=val_idx)

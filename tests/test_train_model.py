@@ -137,3 +137,18 @@ def test_resume_with_another_task_is_refused(data: Path, tmp_path: Path) -> None
     assert "cartpole-swingup" in line and "cartpole-balance" in line
     proc = run("--data", data, "--out", out, "--steps", 4, "--resume", "--preset", "cpu")
     assert proc.returncode == 2 and "--preset" in error_line(proc)
+
+
+def test_training_flags_override_the_preset_and_must_match_on_resume(data: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    flags = ["--free-nats", "0.5", "--kl-balance", "0.8", "--batch", "4", "--length", "16"]
+    r = run("--data", data, "--out", out, "--steps", 2, *TINY, "--rerun", "off", *flags)
+    assert r.returncode == 0, r.stderr[-2000:]
+    saved = weights(out)["train_config"]
+    assert (saved["free_nats"], saved["kl_balance"], saved["batch"], saved["length"]) == (0.5, 0.8, 4, 16)
+    r = run("--data", data, "--out", out, "--steps", 3, "--resume", "--rerun", "off", "--free-nats", "0.5")
+    assert r.returncode == 0, r.stderr[-2000:]  # the same value is accepted
+    r = run("--data", data, "--out", out, "--steps", 4, "--resume", "--rerun", "off", "--kl-balance", "0.5")
+    assert r.returncode == 2
+    expected = f"train_model.py: error: --kl-balance 0.5 differs from the run in {out} (0.8); drop it to resume"
+    assert error_line(r) == expected

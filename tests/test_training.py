@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from torch import Tensor
 
 import planner
 from data.collect import episode_seeds, random_policy, run_episode
@@ -195,3 +196,44 @@ def test_pixel_elbo_trains_on_rendered_frames(tmp_path: Path) -> None:
     assert all(math.isfinite(v) for v in result.last.values()) and result.skipped == 0
     after = evaluate(model, [batch], 0.0, config)
     assert after["val_obs_mse"] < before["val_obs_mse"], (before, after)
+
+
+def _gaussians() -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Posterior and prior means (leaves with gradients) and stds ``[4, 5, 6]``, the same every call."""
+    g = torch.Generator().manual_seed(3)
+    means = [torch.randn(4, 5, 6, generator=g).requires_grad_() for _ in range(2)]
+    return means[0], means[1], torch.rand(4, 5, 6, generator=g) + 0.5, torch.rand(4, 5, 6, generator=g) + 0.5
+
+
+def _kl_grads(config: TrainConfig) -> tuple[float, Tensor, Tensor]:
+    from world_model.rssm import Gaussian, kl_divergence
+    from world_model.training import kl_term
+
+    qm, pm, qs, ps = _gaussians()
+    q, p = Gaussian(qm, qs), Gaussian(pm, ps)
+    kl = kl_divergence(q, p).mean()
+    value = kl_term(q, p, kl, config)
+    value.backward()
+    return float(value), qm.grad, pm.grad
+
+
+def test_kl_balance_half_is_planets_clamped_kl_and_alpha_splits_the_gradient() -> None:
+    from world_model.rssm import Gaussian, kl_divergence
+
+    value, gq, gp = _kl_grads(TrainConfig(free_nats=0.0, kl_balance=0.5))
+    qm, pm, qs, ps = _gaussians()
+    plain = kl_divergence(Gaussian(qm, qs), Gaussian(pm, ps)).mean()
+    plain.backward()
+    assert value == pytest.approx(float(plain), rel=1e-6)
+    torch.testing.assert_close(gq, qm.grad)
+    torch.testing.assert_close(gp, pm.grad)
+    # α = 0.8: the same value; the prior gets 1.6x and the posterior 0.4x of the plain gradient.
+    value8, gq8, gp8 = _kl_grads(TrainConfig(free_nats=0.0, kl_balance=0.8))
+    assert value8 == pytest.approx(value, rel=1e-6)
+    torch.testing.assert_close(gp8, 1.6 * pm.grad)
+    torch.testing.assert_close(gq8, 0.4 * qm.grad)
+    # Below the free nats nothing moves, balanced or not.
+    for balance in (0.5, 0.8):
+        v, gq0, gp0 = _kl_grads(TrainConfig(free_nats=1e6, kl_balance=balance))
+        assert v == pytest.approx(1e6)
+        assert float(gq0.abs().max()) == 0.0 and float(gp0.abs().max()) == 0.0

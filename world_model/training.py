@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from world_model.rssm import RSSM, RSSM_PRESETS, RSSMConfig, kl_divergence
+from world_model.rssm import RSSM, RSSM_PRESETS, Gaussian, RSSMConfig, kl_divergence
 
 NONFINITE_POLICIES = ("stop", "skip")
 
@@ -52,6 +52,9 @@ class TrainConfig:
     """The KL term is max(KL, free_nats): below it the posterior is not pulled toward the prior."""
     kl_scale: float = 1.0
     """Weight of the (clamped) KL term."""
+    kl_balance: float = 0.5
+    """Share of the KL gradient that trains the prior, the rest pulls the posterior (DreamerV2's KL
+    balancing; 0.5 is PlaNet's plain KL). With balancing each share is clamped at ``free_nats`` on its own."""
     reward_scale: float = 10.0
     """Weight of the reward term (PlaNet's official code uses 10)."""
     openloop_horizon: int = 12
@@ -119,8 +122,23 @@ def elbo(
     obs_nll = 0.5 * (recon - x).pow(2).flatten(2).sum(-1).mean()
     reward_nll = 0.5 * (model.reward(out.states) - reward).pow(2).mean()
     kl = kl_divergence(out.posterior, out.prior).mean()
-    loss = obs_nll + config.reward_scale * reward_nll + config.kl_scale * torch.clamp(kl, min=config.free_nats)
+    loss = obs_nll + config.reward_scale * reward_nll + config.kl_scale * kl_term(out.posterior, out.prior, kl, config)
     return loss, {"loss": loss, "obs_nll": obs_nll, "reward_nll": reward_nll, "kl": kl}
+
+
+def kl_term(posterior: Gaussian, prior: Gaussian, kl: Tensor, config: TrainConfig) -> Tensor:
+    """The clamped KL of the loss: its value is PlaNet's max(KL, free nats); its gradient is
+    2α·∇max(KL(sg q ‖ p), f) + 2(1 − α)·∇max(KL(q ‖ sg p), f), α = ``kl_balance`` (DreamerV2's KL
+    balancing, scaled so that α = 0.5 is exactly PlaNet's gradient)."""
+    a, f = config.kl_balance, config.free_nats
+    to_prior = torch.clamp(kl_divergence(detach_gaussian(posterior), prior).mean(), min=f)
+    to_post = torch.clamp(kl_divergence(posterior, detach_gaussian(prior)).mean(), min=f)
+    # Both terms have the value of max(KL, f); subtracting one detached copy keeps the loss's value.
+    return 2.0 * (a * to_prior + (1.0 - a) * to_post) - torch.clamp(kl, min=f).detach()
+
+
+def detach_gaussian(g: Gaussian) -> Gaussian:
+    return Gaussian(g.mean.detach(), g.std.detach())
 
 
 def make_adam(model: RSSM, config: TrainConfig) -> torch.optim.Adam:
