@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     from tqdm import tqdm
 
-    from world_model import fast
+    from world_model import ckernels, fast
     from world_model import planner_bench as pb
     from world_model.fast import DEFAULT_CHUNK
 
@@ -73,6 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         belief = pb.random_belief(model, problem.envs)
         out = {"ours": pb.OurPlanner(model, belief, problem)}
         if ablation:
+            out["eager"] = pb.OurPlanner(model, belief, problem, kernels=False)
             out["one_chunk"] = pb.OurPlanner(model, belief, problem, chunk=None)
             out["unfused"] = pb.OurPlanner(model, belief, problem, fast=False)
         out["plain"] = pb.PlainLoopPlanner(model, belief, problem)
@@ -155,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
         "settings": {
             "problem": vars(base), "flops_per_transition": flops, "device": args.device, "threads": args.threads,
             "clock": clock, "repeats": repeats, "quick": args.quick, "chunk": DEFAULT_CHUNK,
+            "c_kernels": "loaded" if ckernels.load() is not None else ckernels.why_not(),
             "model": "RSSM proprio, deter 200, stoch 30, hidden 200, reward head 230-200-200-1, action 1, random",
             "torch": torch.__version__, "python": platform.python_version(), "cpu": _cpu_name(),
             "cpu_count": os.cpu_count(), "loadavg_start": load_start, "loadavg_end": os.getloadavg(),

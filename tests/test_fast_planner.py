@@ -9,7 +9,7 @@ from conftest import one_line_error, run_script
 from torch import nn
 
 import planner
-from world_model import fast
+from world_model import ckernels, fast
 from world_model import planner_bench as pb
 from world_model.evaluators import LatentEvaluator
 from world_model.rssm import RSSM, LatentState
@@ -157,3 +157,48 @@ def test_peak_tensor_memory_sees_a_temporary() -> None:
         torch.empty(2**18)  # 1 MiB
 
     assert 4.0 <= pb.peak_tensor_memory(burst)["peak_tensor_mib"] < 6.0
+
+
+needs_kernels = pytest.mark.skipif(ckernels.load() is None, reason=f"C kernels unavailable: {ckernels.why_not()}")
+
+
+@needs_kernels
+@pytest.mark.parametrize("sample", [True, False])
+@pytest.mark.parametrize("chunk", [None, 7])
+def test_c_kernels_equal_the_eager_fast_path(sample: bool, chunk: int | None) -> None:
+    model, B = small_model(), 17
+    f, start = fast.fused_weights(model), belief(model, B)
+    actions = torch.rand(B, H, A, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    noise = fast.draw_noise(B, H, model.stoch_size, sample, torch.Generator().manual_seed(3), torch.device("cpu"))
+    r0, s0 = fast.imagine_rewards(f, start, actions, noise, chunk, keep_states=True, kernels=False)
+    r1, s1 = fast.imagine_rewards(f, start, actions, noise, chunk, keep_states=True, kernels=True)
+    torch.testing.assert_close(r1, r0, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(s1.deter, s0.deter, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(s1.stoch, s0.stoch, rtol=1e-5, atol=1e-5)
+
+
+@needs_kernels
+def test_c_kernels_keep_nan_and_match_torch_activations() -> None:
+    """Over a wide input range, and a NaN weight in the GRU gives NaN rewards (not finite garbage)."""
+    model = small_model()
+    with torch.no_grad():
+        model.reward_head[0].bias[0] = 50.0  # large pre-activations through the head's ELU
+    B = 9
+    start, actions = belief(model, B), torch.linspace(-1, 1, B * H * A).reshape(B, H, A)
+    f = fast.fused_weights(model)
+    r0, _ = fast.imagine_rewards(f, start, actions, None, kernels=False)
+    r1, _ = fast.imagine_rewards(f, start, actions, None, kernels=True)
+    torch.testing.assert_close(r1, r0, rtol=1e-5, atol=1e-5)
+    with torch.no_grad():
+        model.gru.weight_hh[3, 0] = float("nan")
+    rewards, _ = fast.imagine_rewards(fast.fused_weights(model), start, actions, None, kernels=True)
+    assert torch.isnan(rewards).all(), rewards
+
+
+def test_c_kernels_can_be_turned_off(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("LATENT_MPC_KERNELS", "0")
+    monkeypatch.setattr(ckernels, "_state", {})
+    assert ckernels.load() is None and ckernels.why_not() == "disabled by LATENT_MPC_KERNELS=0"
+    with pytest.raises(RuntimeError, match="C kernels are not available: disabled"):
+        fast.imagine_rewards(fast.fused_weights(small_model()), belief(small_model(), 2), torch.zeros(2, H, A), None,
+                             kernels=True)  # fmt: skip

@@ -39,6 +39,8 @@ class LatentEvaluator:
         seed: seeds the evaluator's own generator for the sampling noise.
         fast: imagine with ``world_model.fast`` (same results up to float rounding); False: ``RSSM.imagine``.
         chunk: rows imagined at a time on the fast path (None: all at once).
+        kernels: the fast path's fused C kernels on the CPU (``world_model.ckernels``): None when they
+            build here, False never (eager torch).
     """
 
     def __init__(
@@ -52,6 +54,7 @@ class LatentEvaluator:
         seed: int = 0,
         fast: bool = True,
         chunk: int | None = DEFAULT_CHUNK,
+        kernels: bool | None = None,
     ) -> None:
         if horizon < 1 or particles < 1:
             raise ValueError(f"horizon and particles must be >= 1, got {horizon}, {particles}")
@@ -62,7 +65,7 @@ class LatentEvaluator:
         self.model = model
         self.state = state
         self.horizon, self.particles, self.discount, self.sample = int(horizon), int(particles), discount, sample
-        self.fast, self.chunk = fast, chunk
+        self.fast, self.chunk, self.kernels = fast, chunk, kernels
         self.shape: tuple[int, ...] = (self.horizon, model.action_dim)
         self.generator = torch.Generator(device=model.device)
         self.generator.manual_seed(int(seed))
@@ -125,7 +128,7 @@ class LatentEvaluator:
             else:
                 B, H = actions.shape[:2]
                 noise = draw_noise(B, H, self.model.stoch_size, self.sample, self.generator, actions.device)
-                rewards, states = imagine_rewards(fused, start, actions, noise, self.chunk, keep_states)
+                rewards, states = imagine_rewards(fused, start, actions, noise, self.chunk, keep_states, self.kernels)
                 return states, rewards
         states = self.model.imagine(start, actions, sample=self.sample, generator=self.generator)
         return states, self.model.reward(states)

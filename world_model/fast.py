@@ -29,6 +29,7 @@ chunk); a CUDA-graphs capture is not implemented.
 
 from __future__ import annotations
 
+import ctypes
 import math
 import threading
 import weakref
@@ -38,6 +39,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from world_model import ckernels
 from world_model.rssm import RSSM, LatentState
 
 #: Rows per chunk on the CPU: 128-500 measured alike at N=1000 (1 thread), all clearly better than 1000 or 32-64.
@@ -311,6 +313,77 @@ def _chunk_rewards(
     out.copy_(reward.view(H, C).t())
 
 
+def _chunk_rewards_c(
+    lib: ctypes.CDLL,
+    f: FusedRSSM,
+    h0: Tensor,
+    z0: Tensor,
+    actions: Tensor,
+    noise: Tensor | None,
+    buf: dict[str, Tensor],
+    feat: Tensor,
+    out: Tensor,
+    reward_steps: int,
+) -> None:
+    """``_chunk_rewards`` with the C kernels: matmuls without bias (no broadcast copies), then one fused
+    pass each for ELU + bias, the GRU's gates, and the prior's sample."""
+    C, H, A = actions.shape
+    D, S, _, U = f.sizes
+    a_proj, gi, hh, stats, last = (buf[k] for k in ("a_proj", "gi", "hh", "stats", "x"))
+    F_ = 4  # bytes per float32
+    b_h, b_ih, b_prior = f.b_h.data_ptr(), f.b_ih.data_ptr(), f.b_prior.data_ptr()
+    w_h_prior = f.w_h[:, 3 * D :]
+    torch.addmm(f.b_in, actions.transpose(0, 1).reshape(H * C, A), f.w_in_a, out=a_proj.view(H * C, U))
+    torch.mm(h0, f.w_h[:, : 3 * D], out=hh[:, : 3 * D])
+    h_prev, z_prev = h0, z0
+    for t in range(H):
+        x = a_proj[t]
+        x.addmm_(z_prev, f.w_in_z)
+        lib.bias_elu(x.data_ptr(), C, U, U, None)
+        torch.mm(x, f.w_ih, out=gi)
+        h = feat[t, :, :D]
+        lib.gru_gates(gi.data_ptr(), 3 * D, hh.data_ptr(), 3 * D + U, b_ih, b_h, h_prev.data_ptr(), h_prev.stride(0),
+                      h.data_ptr(), D + S, C, D)  # fmt: skip
+        if t < H - 1:
+            torch.mm(h, f.w_h, out=hh)
+            p, ld_p = hh[:, 3 * D :], 3 * D + U
+        else:
+            torch.mm(h, w_h_prior, out=last)
+            p, ld_p = last, U
+        lib.bias_elu(p.data_ptr(), C, U, ld_p, b_h + F_ * 3 * D)
+        torch.mm(p, f.w_prior, out=stats)
+        z = feat[t, :, D:]
+        if noise is None:
+            lib.prior_sample(stats.data_ptr(), 2 * S, b_prior, None, 0, z.data_ptr(), D + S, C, S, f.min_std)
+        else:
+            e = noise[t]
+            lib.prior_sample(stats.data_ptr(), 2 * S, b_prior, e.data_ptr(), e.stride(0), z.data_ptr(), D + S, C, S,
+                             f.min_std)  # fmt: skip
+        h_prev, z_prev = h, z
+    rows = feat.view(H * C, D + S)
+    reward = buf["reward"]
+    block = reward_steps * C
+    for r0 in range(0, H * C, block):
+        y = rows[r0 : r0 + block]
+        for i, (w, b) in enumerate(f.reward[:-1]):
+            hidden = buf[f"hidden{i}"][: y.shape[0]]
+            torch.mm(y, w, out=hidden)
+            lib.bias_elu(hidden.data_ptr(), hidden.shape[0], hidden.shape[1], hidden.shape[1], b.data_ptr())
+            y = hidden
+        w, b = f.reward[-1]
+        torch.addmm(b, y, w, out=reward[r0 : r0 + block])
+    out.copy_(reward.view(H, C).t())
+
+
+def _kernels(kernels: bool | None, device: torch.device) -> ctypes.CDLL | None:
+    if kernels is False or device.type != "cpu":
+        return None
+    lib = ckernels.load()
+    if lib is None and kernels:
+        raise RuntimeError(f"the fast path's C kernels are not available: {ckernels.why_not()}")
+    return lib
+
+
 def imagine_rewards(
     fused: FusedRSSM,
     start: LatentState,
@@ -318,12 +391,15 @@ def imagine_rewards(
     noise: Tensor | None,
     chunk: int | None = DEFAULT_CHUNK,
     keep_states: bool = False,
+    kernels: bool | None = None,
 ) -> tuple[Tensor, LatentState | None]:
     """Predicted rewards ``[B, H]`` of imagining ``actions [B, H, A]`` from ``start [B]``.
 
     Equals ``model.reward(model.imagine(start, actions))`` when ``noise [H, B, S]`` is the draw
     ``imagine`` would make (``draw_noise``), or None for the prior mean. ``chunk`` rows are imagined at a
     time (None: all at once). With ``keep_states`` the imagined states ``[B, H]`` are returned too.
+    ``kernels``: use the C kernels (``world_model.ckernels``) on the CPU; None: when they load, False: never
+    (eager torch; True raises if they cannot be loaded).
     """
     D, S, A, _ = fused.sizes
     B, H = actions.shape[:2]
@@ -341,11 +417,19 @@ def imagine_rewards(
         actions = actions.to(device, torch.float32)
         h0, z0 = start.deter.to(device, torch.float32), start.stoch.to(device, torch.float32)
         scratch = buffers(fused, C, H)
+        lib = _kernels(kernels, device)
+        if lib is not None:
+            h0, z0 = h0.contiguous(), z0.contiguous()
+            noise = None if noise is None else noise.to(device, torch.float32).contiguous()
         for c0 in range(0, B, C):
             rows = slice(c0, min(c0 + C, B))
             buf = scratch.take(rows.stop - c0)
-            _chunk_rewards(fused, h0[rows], z0[rows], actions[rows], None if noise is None else noise[:, rows],
-                           buf, buf["feat"], rewards[rows], scratch.reward_steps)  # fmt: skip
+            args = (fused, h0[rows], z0[rows], actions[rows], None if noise is None else noise[:, rows], buf,
+                    buf["feat"], rewards[rows], scratch.reward_steps)  # fmt: skip
+            if lib is None:
+                _chunk_rewards(*args)
+            else:
+                _chunk_rewards_c(lib, *args)
             if feat_all is not None:
                 feat_all[rows].copy_(buf["feat"].transpose(0, 1))
     states = None if feat_all is None else LatentState(feat_all[..., :D], feat_all[..., D:])

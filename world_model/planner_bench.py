@@ -4,9 +4,11 @@ Every contender solves the same planning problem, PlaNet's CEM through an RSSM f
 sample N action sequences of H steps from N(μ, σ²) clipped to [-1, 1], imagine them, refit μ, σ to the
 top K by predicted return, I times, return the first action of the final mean.
 
-* ``ours``: ``planner.MPC`` + CEM + ``LatentEvaluator`` on the fast path (``world_model.fast``);
+* ``ours``: ``planner.MPC`` + CEM + ``LatentEvaluator`` on the fast path (``world_model.fast``, with its
+  C kernels where they build);
 * ``unfused``: the same planner with ``LatentEvaluator(fast=False)`` (``RSSM.imagine`` then one reward
-  call), and ``one_chunk``: the fast path without row chunking, to show what each change buys;
+  call), ``eager``: the fast path with torch's elementwise ops instead of the C kernels, and
+  ``one_chunk``: the fast path without row chunking, to show what each change buys;
 * ``plain``: the textbook loop, step by step through the model's modules with the reward summed
   per step (what REFERENCE.md measured at 0.63-0.67 of the matmul peak);
 * ``torchrl``: TorchRL's ``CEMPlanner`` driving the same modules as a ``ModelBasedEnvBase`` with a
@@ -181,8 +183,9 @@ class OurPlanner:
     """``planner.MPC`` with PlaNet's CEM (re-initialized every decision) over a ``LatentEvaluator``."""
 
     def __init__(self, model: RSSM, belief: LatentState, problem: Problem, fast: bool = True,
-                 chunk: int | None = DEFAULT_CHUNK, seed: int = 0) -> None:  # fmt: skip
+                 chunk: int | None = DEFAULT_CHUNK, seed: int = 0, kernels: bool | None = None) -> None:  # fmt: skip
         self.model, self.belief, self.problem, self.fast, self.chunk = model, belief, problem, fast, chunk
+        self.kernels = kernels
         p, A = problem, model.action_dim
 
         def make(e: int) -> planner.Optimizer:
@@ -201,7 +204,7 @@ class OurPlanner:
 
     def __call__(self) -> Tensor:
         ev = LatentEvaluator(self.model, self.belief, self.problem.horizon, seed=self.decisions, fast=self.fast,
-                             chunk=self.chunk)  # fmt: skip
+                             chunk=self.chunk, kernels=self.kernels)  # fmt: skip
         self.decisions += 1
         return self.mpc.act(ev)
 

@@ -11,7 +11,11 @@ Presets (``PRESETS[name] -> (RSSMConfig, TrainConfig)``):
 * ``planet`` — PlaNet's: GRU 200, stochastic 30, hidden 200, batch 50 × length 50, Adam lr 1e-3,
   eps 1e-4, clip 1000, free nats 3, reward loss × 10.
 * ``cpu`` (default) — the same model sizes (GRU 200, stochastic 30, hidden 2×200) and optimizer, batch
-  16 × length 32 (512 steps per update instead of 2500). Measured on the shared 2-core machine with one
+  16 × length 32 (512 steps per update instead of 2500), free nats 1 and KL balancing 0.8 (DreamerV2's).
+  The last two matter most on proprio inputs: with free nats 3 the cartpole model's KL settled at ~2.4,
+  under the clamp, so the prior (what planning imagines with) got no gradient; on the same 100 episodes
+  and 3000 updates CEM through the model scored 160 (PlaNet's KL), 393 (free nats 1) and 774 (free nats
+  1 + balancing 0.8). Measured on the shared 2-core machine with one
   torch thread, proprio cartpole: 11.5 updates/s (``planet``: 4.8 updates/s), so 5000 updates take
   about 7 minutes.
 * ``tiny`` — GRU 32, stochastic 8, hidden 32 (one layer), conv depth 4, batch 8 × length 20: tests and
@@ -53,8 +57,8 @@ class TrainConfig:
     kl_scale: float = 1.0
     """Weight of the (clamped) KL term."""
     kl_balance: float = 0.5
-    """Share of the KL gradient that trains the prior, the rest pulls the posterior (DreamerV2's KL
-    balancing; 0.5 is PlaNet's plain KL). With balancing each share is clamped at ``free_nats`` on its own."""
+    """Share α of the KL gradient that trains the prior, 1 − α pulls the posterior (DreamerV2's KL
+    balancing); 0.5 is PlaNet's plain KL. The loss's value is the same max(KL, free_nats) for every α."""
     reward_scale: float = 10.0
     """Weight of the reward term (PlaNet's official code uses 10)."""
     openloop_horizon: int = 12
@@ -65,7 +69,7 @@ class TrainConfig:
 
 TRAIN_PRESETS: dict[str, TrainConfig] = {
     "planet": TrainConfig(batch=50, length=50),
-    "cpu": TrainConfig(batch=16, length=32),
+    "cpu": TrainConfig(batch=16, length=32, free_nats=1.0, kl_balance=0.8),
     "tiny": TrainConfig(batch=8, length=20),
 }
 PRESETS: dict[str, tuple[RSSMConfig, TrainConfig]] = {k: (RSSM_PRESETS[k], TRAIN_PRESETS[k]) for k in TRAIN_PRESETS}

@@ -1,0 +1,107 @@
+"""The fused elementwise kernels of ``kernels.c``, compiled on first use and called through ctypes.
+
+``load()`` returns the loaded library, or None when it cannot be had (no C compiler, a failed build,
+``LATENT_MPC_KERNELS=0``, or not x86-64/aarch64 Linux); ``why_not()`` then says why, and the fast
+path stays in eager torch. The build is one ``cc`` call (~1 s, no torch headers, no ninja) into
+``$LATENT_MPC_CACHE`` (default ``~/.cache/latent-mpc``), named by a hash of the source, the flags and
+the CPU's feature flags (``-march=native``), written atomically so concurrent processes may race.
+
+Why C and ctypes rather than a torch extension: the kernels only read and write float32 arrays, so
+they need no torch ABI; ctypes costs ~2 µs per call, ~50 calls per 256-row chunk of a 12-step
+rollout, under 1 % of its time.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+
+SOURCE = Path(__file__).with_name("kernels.c")
+# -ffinite-math-only -fno-signed-zeros let GCC if-convert the clamps (see kernels.c); no reassociation.
+FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-fno-math-errno", "-ffinite-math-only",
+         "-fno-signed-zeros", "-fPIC", "-shared")  # fmt: skip
+
+_lock = threading.Lock()
+_state: dict[str, object] = {}
+
+_P, _I, _F = ctypes.c_void_p, ctypes.c_int64, ctypes.c_float
+SIGNATURES = {
+    "bias_elu": (_P, _I, _I, _I, _P),
+    "gru_gates": (_P, _I, _P, _I, _P, _P, _P, _I, _P, _I, _I, _I),
+    "prior_sample": (_P, _I, _P, _P, _I, _P, _I, _I, _I, _F),
+}
+
+
+def cache_dir() -> Path:
+    root = os.environ.get("LATENT_MPC_CACHE")
+    if root:
+        return Path(root)
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "latent-mpc"
+
+
+def _cpu_flags() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _build(compiler: str) -> Path:
+    source = SOURCE.read_bytes()
+    key = hashlib.sha256(b"\0".join([source, " ".join(FLAGS).encode(), compiler.encode(), _cpu_flags().encode(),
+                                     platform.machine().encode()])).hexdigest()[:16]  # fmt: skip
+    target = cache_dir() / f"kernels-{key}.so"
+    if target.exists():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=".kernels-", suffix=".so")
+    os.close(fd)
+    try:
+        proc = subprocess.run([compiler, *FLAGS, "-o", tmp, str(SOURCE)], capture_output=True, text=True, timeout=120)
+        if proc.returncode != 0:
+            raise RuntimeError(f"{compiler} failed: {proc.stderr.strip()[-500:]}")
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return target
+
+
+def load() -> ctypes.CDLL | None:
+    """The kernels library (built and loaded once per process), or None; see ``why_not``."""
+    with _lock:
+        if "lib" in _state:
+            return _state["lib"]  # type: ignore[return-value]
+        lib, reason = None, None
+        compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+        if os.environ.get("LATENT_MPC_KERNELS", "1") == "0":
+            reason = "disabled by LATENT_MPC_KERNELS=0"
+        elif platform.system() != "Linux" or platform.machine() not in ("x86_64", "aarch64"):
+            reason = f"not built on {platform.system()} {platform.machine()}"
+        elif compiler is None:
+            reason = "no C compiler (cc or gcc) on PATH"
+        else:
+            try:
+                lib = ctypes.CDLL(str(_build(compiler)))
+                for name, argtypes in SIGNATURES.items():
+                    fn = getattr(lib, name)
+                    fn.argtypes, fn.restype = argtypes, None
+            except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError) as e:
+                lib, reason = None, f"build failed: {e}"
+        _state["lib"], _state["reason"] = lib, reason
+        return lib
+
+
+def why_not() -> str | None:
+    """Why ``load()`` returned None (None when it loaded or was not tried)."""
+    return _state.get("reason")  # type: ignore[return-value]
