@@ -33,6 +33,7 @@ import ctypes
 import math
 import threading
 import weakref
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
@@ -247,6 +248,31 @@ def elu_(x: Tensor, scratch: Tensor) -> Tensor:
     return torch.maximum(x, e, out=x)
 
 
+def _reward_head(
+    f: FusedRSSM,
+    feat: Tensor,
+    buf: dict[str, Tensor],
+    out: Tensor,
+    reward_steps: int,
+    layer: Callable[[Tensor, Tensor, Tensor, Tensor], None],
+) -> None:
+    """The reward head once over all H steps of a chunk, ``reward_steps`` steps' rows at a time:
+    ``feat [H, C, D + S] -> out [C, H]``; ``layer(y, W, b, hidden)`` writes ELU(y W + b) into ``hidden``."""
+    H, C, F_ = feat.shape
+    rows = feat.view(H * C, F_)
+    reward = buf["reward"]
+    block = reward_steps * C
+    for r0 in range(0, H * C, block):
+        y = rows[r0 : r0 + block]
+        for i, (w, b) in enumerate(f.reward[:-1]):
+            hidden = buf[f"hidden{i}"][: y.shape[0]]
+            layer(y, w, b, hidden)
+            y = hidden
+        w, b = f.reward[-1]
+        torch.addmm(b, y, w, out=reward[r0 : r0 + block])
+    out.copy_(reward.view(H, C).t())
+
+
 def _chunk_rewards(
     f: FusedRSSM,
     h0: Tensor,
@@ -297,20 +323,11 @@ def _chunk_rewards(
             softplus_(stats[:, S:], std).add_(f.min_std)
             torch.addcmul(stats[:, :S], std, noise[t], out=z)
         h_prev, z_prev = h, z
-    # The reward head once over all H steps of the chunk, a few steps' rows at a time: [H * C, D + S] -> [H * C].
-    rows = feat.view(H * C, D + S)
-    reward = buf["reward"]
-    block = reward_steps * C
-    for r0 in range(0, H * C, block):
-        y = rows[r0 : r0 + block]
-        for i, (w, b) in enumerate(f.reward[:-1]):
-            hidden = buf[f"hidden{i}"][: y.shape[0]]
-            torch.addmm(b, y, w, out=hidden)
-            elu_(hidden, buf["scratch"])
-            y = hidden
-        w, b = f.reward[-1]
-        torch.addmm(b, y, w, out=reward[r0 : r0 + block])
-    out.copy_(reward.view(H, C).t())
+    def layer(y: Tensor, w: Tensor, b: Tensor, hidden: Tensor) -> None:
+        torch.addmm(b, y, w, out=hidden)
+        elu_(hidden, buf["scratch"])
+
+    _reward_head(f, feat, buf, out, reward_steps, layer)
 
 
 def _chunk_rewards_c(
@@ -360,19 +377,11 @@ def _chunk_rewards_c(
             lib.prior_sample(stats.data_ptr(), 2 * S, b_prior, e.data_ptr(), e.stride(0), z.data_ptr(), D + S, C, S,
                              f.min_std)  # fmt: skip
         h_prev, z_prev = h, z
-    rows = feat.view(H * C, D + S)
-    reward = buf["reward"]
-    block = reward_steps * C
-    for r0 in range(0, H * C, block):
-        y = rows[r0 : r0 + block]
-        for i, (w, b) in enumerate(f.reward[:-1]):
-            hidden = buf[f"hidden{i}"][: y.shape[0]]
-            torch.mm(y, w, out=hidden)
-            lib.bias_elu(hidden.data_ptr(), hidden.shape[0], hidden.shape[1], hidden.shape[1], b.data_ptr())
-            y = hidden
-        w, b = f.reward[-1]
-        torch.addmm(b, y, w, out=reward[r0 : r0 + block])
-    out.copy_(reward.view(H, C).t())
+    def layer(y: Tensor, w: Tensor, b: Tensor, hidden: Tensor) -> None:
+        torch.mm(y, w, out=hidden)
+        lib.bias_elu(hidden.data_ptr(), hidden.shape[0], hidden.shape[1], hidden.shape[1], b.data_ptr())
+
+    _reward_head(f, feat, buf, out, reward_steps, layer)
 
 
 def _kernels(kernels: bool | None, device: torch.device) -> ctypes.CDLL | None:
