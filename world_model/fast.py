@@ -384,8 +384,12 @@ def _chunk_rewards_c(
     _reward_head(f, feat, buf, out, reward_steps, layer)
 
 
-def _kernels(kernels: bool | None, device: torch.device) -> ctypes.CDLL | None:
-    if kernels is False or device.type != "cpu":
+def _kernels(kernels: bool | None, fused: FusedRSSM) -> ctypes.CDLL | None:
+    """The C kernels if asked for and usable: float32 weights on the CPU (they read raw float32 memory)."""
+    if kernels is False or fused.w_h.device.type != "cpu" or fused.w_h.dtype != torch.float32:
+        if kernels:
+            raise RuntimeError(f"the fast path's C kernels need float32 CPU weights, got {fused.w_h.dtype} on "
+                               f"{fused.w_h.device}")
         return None
     lib = ckernels.load()
     if lib is None and kernels:
@@ -426,7 +430,7 @@ def imagine_rewards(
         actions = actions.to(device, torch.float32)
         h0, z0 = start.deter.to(device, torch.float32), start.stoch.to(device, torch.float32)
         scratch = buffers(fused, C, H)
-        lib = _kernels(kernels, device)
+        lib = _kernels(kernels, fused)
         if lib is not None:
             h0, z0 = h0.contiguous(), z0.contiguous()
             noise = None if noise is None else noise.to(device, torch.float32).contiguous()
