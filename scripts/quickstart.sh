@@ -18,10 +18,12 @@ fi
 OUT=runs/quickstart
 RESUME=()
 [ -e "$OUT/latest.pt" ] && RESUME=(--resume)
+# One torch thread: these small recurrent ops gain nothing from a second and lose much when cores are shared.
 python scripts/train_agent.py --task cartpole-swingup --env-steps "${ENV_STEPS:-20000}" --eval-every 5000 \
-  --preset cpu --out "$OUT" "${RESUME[@]}"
+  --preset cpu --threads "${THREADS:-1}" --out "$OUT" "${RESUME[@]}"
 if [ ! -e "$OUT/eval/results.json" ]; then
   rm -rf "$OUT/eval"
-  python scripts/run_mpc.py --model "$OUT" --optimizer cem --preset cpu --episodes 2 --out "$OUT/eval"
+  python scripts/run_mpc.py --model "$OUT" --optimizer cem --preset cpu --episodes 2 --threads "${THREADS:-1}" \
+    --out "$OUT/eval"
 fi
 echo "curve: $OUT/curve.png  results: $OUT/eval/results.json  view: rerun $OUT/eval/recording.rrd"
