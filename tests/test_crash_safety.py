@@ -84,6 +84,13 @@ def fingerprint(folder: Path) -> set[tuple[str, int, int]]:
     return found
 
 
+def default_sigint() -> None:
+    """In the child before exec: SIGINT as in a foreground process. A test run started in the background
+    (``cmd &`` in a script) inherits SIGINT ignored, and a SIGINT landing before the script installs
+    its handler (during imports) would then be ignored instead of interrupting."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def kill_loop(target: Target, kills: int, interrupts: int, seed: int, limit_s: float) -> Report:
     """Start, signal, check, repeat: ``kills`` SIGKILLs and ``interrupts`` SIGINTs in a seeded order.
 
@@ -101,7 +108,7 @@ def kill_loop(target: Target, kills: int, interrupts: int, seed: int, limit_s: f
         before = fingerprint(target.folder)
         with open(log, "w") as err:
             proc = subprocess.Popen([sys.executable, str(ROOT / "scripts" / f"{target.name}.py"), *target.argv],
-                                    cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err)
+                                    cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err, preexec_fn=default_sigint)
         try:
             # Mostly after the restarted run has written a random number of times (so signals land
             # all along the run: mid-episode, mid-write, mid-update); one SIGKILL in five at any
