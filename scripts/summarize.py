@@ -115,7 +115,9 @@ def markdown(results: list[dict[str, Any]], curves: list[dict[str, Any]]) -> str
     return "\n".join(lines)
 
 
-def plot(path: Path, results: list[dict[str, Any]], curves: list[tuple[str, list[dict[str, str]]]]) -> None:
+def plot(path: Path, results: list[dict[str, Any]], curves: list[tuple[str, list[dict[str, str]]]],
+         names: list[str]) -> None:
+    """Eval-return curves (one line per run, labelled ``task: run folder``), or one bar per results group."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -123,10 +125,10 @@ def plot(path: Path, results: list[dict[str, Any]], curves: list[tuple[str, list
 
     fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
     if curves:
-        for task, rows in curves:
+        for (task, rows), name in zip(curves, names, strict=True):
             pts = curve_points(rows)
             if pts:
-                ax.plot(*zip(*pts, strict=True), "o-", ms=3, alpha=0.8, label=task)
+                ax.plot(*zip(*pts, strict=True), "o-", ms=3, alpha=0.8, label=f"{task}: {name}")
         ax.set_xlabel("env steps")
         ax.set_ylabel("eval return")
     else:
@@ -148,9 +150,10 @@ def main(argv: list[str] | None = None) -> int:
     loaded = [load_run(p) for p in args.runs]
     out = _cli.prepare_out(args.out) if args.out is not None else None
     results = summarize_results([x for kind, x in loaded if kind == "results"])
-    curve_runs = []
+    curve_runs, names = [], []
     for path, (kind, rows) in zip(args.runs, loaded, strict=True):
         if kind == "curve":
+            names.append(path.resolve().name)
             meta = path / "data" / "meta.json"
             task = json.loads(meta.read_text())["task"] if meta.exists() else path.name
             curve_runs.append((task, rows))
@@ -160,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     if out is not None:
         _cli.atomic_write_text(out / "summary.md", text + "\n")
         _cli.atomic_write_json(out / "summary.json", {"results": results, "curves": curves})
-        plot(out / "summary.png", results, curve_runs)
+        plot(out / "summary.png", results, curve_runs, names)
     return 0
 
 
