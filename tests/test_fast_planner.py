@@ -202,3 +202,17 @@ def test_c_kernels_can_be_turned_off(monkeypatch: pytest.MonkeyPatch) -> None:
     with pytest.raises(RuntimeError, match="C kernels are not available: disabled"):
         fast.imagine_rewards(fast.fused_weights(small_model()), belief(small_model(), 2), torch.zeros(2, H, A), None,
                              kernels=True)  # fmt: skip
+
+
+def test_a_failing_compiler_falls_back_to_eager(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
+    monkeypatch.setenv("CC", "/bin/false")
+    monkeypatch.setenv("LATENT_MPC_CACHE", str(tmp_path))  # nothing cached: it must build
+    monkeypatch.setattr(ckernels, "_state", {})
+    if ckernels.load() is not None:
+        pytest.skip("platform without the kernels build")
+    assert ckernels.why_not().startswith("build failed: /bin/false failed"), ckernels.why_not()
+    assert list(tmp_path.iterdir()) == []  # no half-written library left behind
+    model = small_model()
+    start, actions = belief(model, 3), torch.zeros(3, H, A)
+    got, _ = fast.imagine_rewards(fast.fused_weights(model), start, actions, None)  # kernels=None: eager
+    torch.testing.assert_close(got, model.reward(model.imagine(start, actions, sample=False)), rtol=1e-5, atol=1e-5)
