@@ -214,7 +214,7 @@ def _kl_grads(config: TrainConfig) -> tuple[float, Tensor, Tensor]:
     kl = kl_divergence(q, p).mean()
     value = kl_term(q, p, kl, config)
     value.backward()
-    return float(value), qm.grad, pm.grad
+    return float(value.detach()), qm.grad, pm.grad
 
 
 def test_kl_balance_half_is_planets_clamped_kl_and_alpha_splits_the_gradient() -> None:
