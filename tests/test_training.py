@@ -224,7 +224,7 @@ def test_kl_balance_half_is_planets_clamped_kl_and_alpha_splits_the_gradient() -
     qm, pm, qs, ps = _gaussians()
     plain = kl_divergence(Gaussian(qm, qs), Gaussian(pm, ps)).mean()
     plain.backward()
-    assert value == pytest.approx(float(plain), rel=1e-6)
+    assert value == pytest.approx(float(plain.detach()), rel=1e-6)
     torch.testing.assert_close(gq, qm.grad)
     torch.testing.assert_close(gp, pm.grad)
     # α = 0.8: the same value; the prior gets 1.6x and the posterior 0.4x of the plain gradient.
