@@ -16,7 +16,7 @@ import math
 import os
 import sys
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -133,6 +133,11 @@ def unit_float(text: str) -> float:
     return _number(text, float, lambda v: 0.0 <= v <= 1.0, "a number in [0, 1]")
 
 
+def fraction(text: str) -> float:
+    """argparse type: a number strictly between 0 and 1."""
+    return _number(text, float, lambda v: 0.0 < v < 1.0, "a number in (0, 1)")
+
+
 def nonnegative_float(text: str) -> float:
     """argparse type: a finite float >= 0."""
     return _number(text, float, lambda v: 0 <= v < math.inf, "a number >= 0")
@@ -159,12 +164,15 @@ def train_config_from_args(args: argparse.Namespace, config: Any, resumed_from: 
     given = {name: getattr(args, name) for name, _, _ in TRAIN_FLAGS if getattr(args, name) is not None}
     if resumed_from is not None:
         for name, value in given.items():
-            if value != getattr(config, name):
-                flag = "--" + name.replace("_", "-")
-                raise UsageError(f"{flag} {value} differs from the run in {resumed_from} "
-                                 f"({getattr(config, name)}); drop it to resume")
+            refuse_changed("--" + name.replace("_", "-"), value, getattr(config, name), resumed_from)
         return config
     return dataclasses.replace(config, **given)
+
+
+def refuse_changed(flag: str, given: object, saved: object, run: Path) -> None:
+    """Resuming the run in ``run``: a ``flag`` given with another value than the run's is a usage error."""
+    if given is not None and given != saved:
+        raise UsageError(f"{flag} {given} differs from the run in {run} ({saved}); drop it to resume")
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -234,14 +242,10 @@ def check_task(task: str | None) -> None:
     """Refuse an unknown ``--task`` before torch is imported (seconds) or an environment is built."""
     if task is None:
         return
-    from data.envs import RenderError, UnknownTaskError, default_action_repeat
+    from data.envs import default_action_repeat
 
-    try:
+    with env_errors():  # dm_control's import sets up the GL backend: RenderError is possible here too
         default_action_repeat(task)
-    except UnknownTaskError as e:
-        raise UsageError(f"--task: {e}") from None
-    except RenderError as e:  # dm_control's import sets up the GL backend
-        raise RunError(str(e)) from None
 
 
 def seed_globals(seed: int) -> None:
@@ -334,10 +338,20 @@ def episode_summary(returns: list[float]) -> dict[str, float | None]:
 def build_env(task: str, **kwargs: Any) -> Any:
     """``data.envs.make_env(task, **kwargs)`` with its errors as the scripts report them: an unknown
     task or bad option is a usage error (exit 2), no renderer is a run error (exit 1)."""
-    from data.envs import RenderError, UnknownTaskError, make_env
+    from data.envs import make_env
+
+    with env_errors():
+        return make_env(task, **kwargs)
+
+
+@contextlib.contextmanager
+def env_errors() -> Iterator[None]:
+    """Map ``data.envs`` errors as the scripts report them: an unknown task or a bad option is a usage
+    error (exit 2), no renderer a run error (exit 1)."""
+    from data.envs import RenderError, UnknownTaskError
 
     try:
-        return make_env(task, **kwargs)
+        yield
     except UnknownTaskError as e:
         raise UsageError(f"--task: {e}") from None
     except RenderError as e:

@@ -34,14 +34,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     _cli.check_out(args.out)
 
-    from data.envs import RenderError, UnknownTaskError, default_action_repeat, make_env
+    from data.envs import RenderError, default_action_repeat, make_env
 
-    try:
+    with _cli.env_errors():
         repeat = args.action_repeat or default_action_repeat(args.task)
-    except UnknownTaskError as e:
-        raise UsageError(f"--task: {e}") from None
-    except RenderError as e:
-        raise RunError(str(e)) from None
     if args.episode_steps % repeat:
         lo = args.episode_steps // repeat * repeat
         hint = f"e.g. {lo} or {lo + repeat}" if lo else f"e.g. {repeat}"

@@ -40,17 +40,6 @@ PRESET_NAMES = ("cpu", "planet", "tiny")
 METRICS = "metrics.jsonl"
 
 
-def fraction(text: str) -> float:
-    """argparse type: a number strictly between 0 and 1."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {text!r}") from None
-    if not 0.0 < value < 1.0:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {text}")
-    return value
-
-
 # What train_model's checkpoints carry in ``extra`` to be resumed.
 RUN_KEYS = ("preset", "seed", "device", "block", "reward_const", "train_episodes", "val_episodes", "val_batches",
             "skipped")
@@ -72,7 +61,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--checkpoint-every", type=positive_int, default=1000, help="steps between checkpoints (default 1000)"
     )
     _cli.add_train_config_args(p)
-    p.add_argument("--val-fraction", type=fraction, default=0.1, help="episodes held out, last ones (default 0.1)")
+    p.add_argument("--val-fraction", type=_cli.fraction, default=0.1, help="episodes held out, last ones (default 0.1)")
     p.add_argument("--val-batches", type=positive_int, default=4, help="fixed validation batches (default 4)")
     p.add_argument(
         "--threads",
@@ -232,9 +221,8 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
             raise UsageError(f"--out {out}: latest.pt was not written by train_model (it lacks {', '.join(lacking)}); "
                              "train into a new --out")
         preset, seed = extra["preset"], extra["seed"]
-        for flag, given, saved in (("--preset", args.preset, preset), ("--seed", args.seed, seed)):
-            if given is not None and given != saved:
-                raise UsageError(f"{flag} {given} differs from the run in {out} ({saved}); drop it to resume")
+        _cli.refuse_changed("--preset", args.preset, preset, out)
+        _cli.refuse_changed("--seed", args.seed, seed, out)
         if extra["device"] != args.device:
             raise UsageError(f"--device {args.device}: the run in {out} trained on {extra['device']}; resume there")
         train_idx, val_idx = extra["train_episodes"], extra["val_episodes"]

@@ -206,13 +206,12 @@ def _gaussians() -> tuple[Tensor, Tensor, Tensor, Tensor]:
 
 
 def _kl_grads(config: TrainConfig) -> tuple[float, Tensor, Tensor]:
-    from world_model.rssm import Gaussian, kl_divergence
+    from world_model.rssm import Gaussian
     from world_model.training import kl_term
 
     qm, pm, qs, ps = _gaussians()
     q, p = Gaussian(qm, qs), Gaussian(pm, ps)
-    kl = kl_divergence(q, p).mean()
-    value = kl_term(q, p, kl, config)
+    value = kl_term(q, p, config)
     value.backward()
     return float(value.detach()), qm.grad, pm.grad
 

@@ -323,6 +323,7 @@ def _chunk_rewards(
             softplus_(stats[:, S:], std).add_(f.min_std)
             torch.addcmul(stats[:, :S], std, noise[t], out=z)
         h_prev, z_prev = h, z
+
     def layer(y: Tensor, w: Tensor, b: Tensor, hidden: Tensor) -> None:
         torch.addmm(b, y, w, out=hidden)
         elu_(hidden, buf["scratch"])
@@ -377,6 +378,7 @@ def _chunk_rewards_c(
             lib.prior_sample(stats.data_ptr(), 2 * S, b_prior, e.data_ptr(), e.stride(0), z.data_ptr(), D + S, C, S,
                              f.min_std)  # fmt: skip
         h_prev, z_prev = h, z
+
     def layer(y: Tensor, w: Tensor, b: Tensor, hidden: Tensor) -> None:
         torch.mm(y, w, out=hidden)
         lib.bias_elu(hidden.data_ptr(), hidden.shape[0], hidden.shape[1], hidden.shape[1], b.data_ptr())

@@ -126,11 +126,11 @@ def elbo(
     obs_nll = 0.5 * (recon - x).pow(2).flatten(2).sum(-1).mean()
     reward_nll = 0.5 * (model.reward(out.states) - reward).pow(2).mean()
     kl = kl_divergence(out.posterior, out.prior).mean()
-    loss = obs_nll + config.reward_scale * reward_nll + config.kl_scale * kl_term(out.posterior, out.prior, kl, config)
+    loss = obs_nll + config.reward_scale * reward_nll + config.kl_scale * kl_term(out.posterior, out.prior, config)
     return loss, {"loss": loss, "obs_nll": obs_nll, "reward_nll": reward_nll, "kl": kl}
 
 
-def kl_term(posterior: Gaussian, prior: Gaussian, kl: Tensor, config: TrainConfig) -> Tensor:
+def kl_term(posterior: Gaussian, prior: Gaussian, config: TrainConfig) -> Tensor:
     """The clamped KL of the loss: its value is PlaNet's max(KL, free nats); its gradient is
     2α·∇max(KL(sg q ‖ p), f) + 2(1 − α)·∇max(KL(q ‖ sg p), f), α = ``kl_balance`` (DreamerV2's KL
     balancing, scaled so that α = 0.5 is exactly PlaNet's gradient)."""
@@ -138,7 +138,7 @@ def kl_term(posterior: Gaussian, prior: Gaussian, kl: Tensor, config: TrainConfi
     to_prior = torch.clamp(kl_divergence(detach_gaussian(posterior), prior).mean(), min=f)
     to_post = torch.clamp(kl_divergence(posterior, detach_gaussian(prior)).mean(), min=f)
     # Both terms have the value of max(KL, f); subtracting one detached copy keeps the loss's value.
-    return 2.0 * (a * to_prior + (1.0 - a) * to_post) - torch.clamp(kl, min=f).detach()
+    return 2.0 * (a * to_prior + (1.0 - a) * to_post) - to_prior.detach()
 
 
 def detach_gaussian(g: Gaussian) -> Gaussian:
