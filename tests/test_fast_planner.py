@@ -164,9 +164,10 @@ needs_kernels = pytest.mark.skipif(ckernels.load() is None, reason=f"C kernels u
 
 @needs_kernels
 @pytest.mark.parametrize("sample", [True, False])
-@pytest.mark.parametrize("chunk", [None, 7])
-def test_c_kernels_equal_the_eager_fast_path(sample: bool, chunk: int | None) -> None:
-    model, B = small_model(), 17
+@pytest.mark.parametrize(("B", "chunk"), [(17, None), (17, 7), (53, None)])
+def test_c_kernels_equal_the_eager_fast_path(sample: bool, B: int, chunk: int | None) -> None:
+    """Sizes that are not multiples of the kernel's 16-column blocks, nor B of its 24-row blocks."""
+    model = small_model()
     f, start = fast.fused_weights(model), belief(model, B)
     actions = torch.rand(B, H, A, generator=torch.Generator().manual_seed(2)) * 2 - 1
     noise = fast.draw_noise(B, H, model.stoch_size, sample, torch.Generator().manual_seed(3), torch.device("cpu"))

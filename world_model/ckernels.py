@@ -1,4 +1,4 @@
-"""The fused elementwise kernels of ``kernels.c``, compiled on first use and called through ctypes.
+"""The C kernels of ``kernels.c`` (the fused imagination), compiled on first use, called through ctypes.
 
 ``load()`` returns the loaded library, or None when it cannot be had (no C compiler, a failed build,
 ``LATENT_MPC_KERNELS=0``, or not x86-64/aarch64 Linux); ``why_not()`` then says why, and the fast
@@ -7,8 +7,7 @@ path stays in eager torch. The build is one ``cc`` call (~1 s, no torch headers,
 the CPU's feature flags (``-march=native``), written atomically so concurrent processes may race.
 
 Why C and ctypes rather than a torch extension: the kernels only read and write float32 arrays, so
-they need no torch ABI; ctypes costs ~2 µs per call, ~50 calls per 256-row chunk of a 12-step
-rollout, under 1 % of its time.
+they need no torch ABI; ctypes costs ~2 µs per call, and one evaluation of a population is one call.
 """
 
 from __future__ import annotations
@@ -32,10 +31,25 @@ _lock = threading.Lock()
 _state: dict[str, object] = {}
 
 _P, _I, _F = ctypes.c_void_p, ctypes.c_int64, ctypes.c_float
+
+
+#: Reward head layers the C imagination takes (``MAX_HEAD`` in kernels.c).
+MAX_HEAD = 8
+
+
+class RSSMWeights(ctypes.Structure):
+    """``rssm_weights`` of kernels.c: sizes and pointers to the packed weights (``fast.pack_weights``)."""
+
+    _fields_ = [("D", _I), ("S", _I), ("U", _I), ("A", _I), *((name, _P) for name in ("w_x", "b_x", "w_gx", "w_gh",
+                "b_g", "w_p1", "b_p1", "w_p2", "b_p2")), ("n_head", _I), ("head_width", _I * MAX_HEAD),
+                ("w_head", _P * MAX_HEAD), ("b_head", _P * MAX_HEAD), ("min_std", _F)]  # fmt: skip
+
+
+_W = ctypes.POINTER(RSSMWeights)
+#: name -> (argument types, return type)
 SIGNATURES = {
-    "bias_elu": (_P, _I, _I, _I, _P),
-    "gru_gates": (_P, _I, _P, _I, _P, _P, _P, _I, _P, _I, _I, _I),
-    "prior_sample": (_P, _I, _P, _P, _I, _P, _I, _I, _I, _F),
+    "rssm_workspace": ((_W, _I, _I), _I),
+    "rssm_imagine": ((_W, _I, _I, _I, _P, _I, _P, _I, _P, _P, _I, _I, _P, _I, _P, _I, _I, _P), None),
 }
 
 
@@ -93,9 +107,9 @@ def load() -> ctypes.CDLL | None:
         else:
             try:
                 lib = ctypes.CDLL(str(_build(compiler)))
-                for name, argtypes in SIGNATURES.items():
+                for name, (argtypes, restype) in SIGNATURES.items():
                     fn = getattr(lib, name)
-                    fn.argtypes, fn.restype = argtypes, None
+                    fn.argtypes, fn.restype = argtypes, restype
             except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError) as e:
                 lib, reason = None, f"build failed: {e}"
         _state["lib"], _state["reason"] = lib, reason

@@ -82,6 +82,8 @@ class FusedRSSM:
     """The prior's std floor."""
     scratch: dict = field(default_factory=dict, compare=False, repr=False)
     """Cached scratch buffers by (chunk, horizon, thread), see ``buffers``."""
+    packed: dict = field(default_factory=dict, compare=False, repr=False)
+    """The weights packed for the C rollout (``pack_rollout``), built on first use."""
 
     @property
     def sizes(self) -> tuple[int, int, int, int]:
@@ -190,6 +192,7 @@ class _Buffers:
     def __init__(self, f: FusedRSSM, C: int, H: int, device: torch.device) -> None:
         D, S, _, U = f.sizes
         widths = [w.shape[1] for w, _ in f.reward[:-1]]
+
         self.reward_steps = max(1, min(H, REWARD_ROWS // C))
         R = self.reward_steps
         # name -> shape as a function of the chunk's rows c
@@ -331,59 +334,81 @@ def _chunk_rewards(
     _reward_head(f, feat, buf, out, reward_steps, layer)
 
 
-def _chunk_rewards_c(
-    lib: ctypes.CDLL,
-    f: FusedRSSM,
-    h0: Tensor,
-    z0: Tensor,
-    actions: Tensor,
-    noise: Tensor | None,
-    buf: dict[str, Tensor],
-    feat: Tensor,
-    out: Tensor,
-    reward_steps: int,
-) -> None:
-    """``_chunk_rewards`` with the C kernels: matmuls without bias (no broadcast copies), then one fused
-    pass each for ELU + bias, the GRU's gates, and the prior's sample."""
-    C, H, A = actions.shape
-    D, S, _, U = f.sizes
-    a_proj, gi, hh, stats, last = (buf[k] for k in ("a_proj", "gi", "hh", "stats", "x"))
-    F_ = 4  # bytes per float32
-    b_h, b_ih, b_prior = f.b_h.data_ptr(), f.b_ih.data_ptr(), f.b_prior.data_ptr()
-    w_h_prior = f.w_h[:, 3 * D :]
-    torch.addmm(f.b_in, actions.transpose(0, 1).reshape(H * C, A), f.w_in_a, out=a_proj.view(H * C, U))
-    torch.mm(h0, f.w_h[:, : 3 * D], out=hh[:, : 3 * D])
-    h_prev, z_prev = h0, z0
-    for t in range(H):
-        x = a_proj[t]
-        x.addmm_(z_prev, f.w_in_z)
-        lib.bias_elu(x.data_ptr(), C, U, U, None)
-        torch.mm(x, f.w_ih, out=gi)
-        h = feat[t, :, :D]
-        lib.gru_gates(gi.data_ptr(), 3 * D, hh.data_ptr(), 3 * D + U, b_ih, b_h, h_prev.data_ptr(), h_prev.stride(0),
-                      h.data_ptr(), D + S, C, D)  # fmt: skip
-        if t < H - 1:
-            torch.mm(h, f.w_h, out=hh)
-            p, ld_p = hh[:, 3 * D :], 3 * D + U
-        else:
-            torch.mm(h, w_h_prior, out=last)
-            p, ld_p = last, U
-        lib.bias_elu(p.data_ptr(), C, U, ld_p, b_h + F_ * 3 * D)
-        torch.mm(p, f.w_prior, out=stats)
-        z = feat[t, :, D:]
-        if noise is None:
-            lib.prior_sample(stats.data_ptr(), 2 * S, b_prior, None, 0, z.data_ptr(), D + S, C, S, f.min_std)
-        else:
-            e = noise[t]
-            lib.prior_sample(stats.data_ptr(), 2 * S, b_prior, e.data_ptr(), e.stride(0), z.data_ptr(), D + S, C, S,
-                             f.min_std)  # fmt: skip
-        h_prev, z_prev = h, z
+#: Rows the C imagination carries through all H steps at a time (a multiple of its 12-row micro-tiles):
+#: 12-96 measured alike; 24 keeps a block's activations in L1.
+BLOCK_ROWS = 24
 
-    def layer(y: Tensor, w: Tensor, b: Tensor, hidden: Tensor) -> None:
-        torch.mm(y, w, out=hidden)
-        lib.bias_elu(hidden.data_ptr(), hidden.shape[0], hidden.shape[1], hidden.shape[1], b.data_ptr())
 
-    _reward_head(f, feat, buf, out, reward_steps, layer)
+def _blocks16(w: Tensor, groups: int = 1) -> Tensor:
+    """``w [K, G n]`` (G column groups of n) -> ``[ceil(n/16), K, G, 16]``: for each 16-column block, the G
+    groups' columns side by side, K-major, zero-padded (the layout kernels.c's micro-kernels stream)."""
+    K, n = w.shape[0], w.shape[1] // groups
+    nb = -(-n // 16)
+    parts = [F.pad(g, (0, 16 * nb - n)).reshape(K, nb, 16) for g in w.split(n, 1)]
+    return torch.stack(parts, 2).permute(1, 0, 2, 3).contiguous()
+
+
+def _bias16(b: Tensor, groups: int = 1) -> Tensor:
+    """``b [G n]`` -> ``[ceil(n/16), G, 16]``, the biases matching ``_blocks16``'s columns."""
+    n = b.shape[0] // groups
+    nb = -(-n // 16)
+    return torch.stack([F.pad(g, (0, 16 * nb - n)).reshape(nb, 16) for g in b.split(n)], 1).contiguous()
+
+
+@dataclass(frozen=True)
+class PackedWeights:
+    """A FusedRSSM's weights packed for kernels.c's ``rssm_imagine``, and the struct pointing at them."""
+
+    tensors: dict[str, Tensor]
+    """The packed weights (kept alive here: the struct holds raw pointers into them)."""
+    struct: ckernels.RSSMWeights
+    """kernels.c's ``rssm_weights``."""
+
+
+def pack_weights(f: FusedRSSM) -> PackedWeights:
+    """``f`` packed for the C imagination, cached on ``f`` (a FusedRSSM's weights never change)."""
+    hit = f.packed.get("c")
+    if hit is not None:
+        return hit
+    if len(f.reward) > ckernels.MAX_HEAD or f.reward[-1][0].shape[1] != 1:
+        raise UnsupportedModel(f"C kernels: the reward head must have at most {ckernels.MAX_HEAD} layers, the last "
+                               "one output")  # fmt: skip
+    D, S, A, U = f.sizes
+    b_ih, b_hh = f.b_ih, f.b_h[: 3 * D]
+    gate_bias = torch.cat([b_ih[: 2 * D] + b_hh[: 2 * D], b_ih[2 * D :], b_hh[2 * D :]])  # r, u summed; n's apart
+    tensors = {
+        "w_x": _blocks16(torch.cat([f.w_in_z, f.w_in_a])), "b_x": _bias16(f.b_in),
+        "w_gx": _blocks16(f.w_ih, 3), "w_gh": _blocks16(f.w_h[:, : 3 * D], 3), "b_g": _bias16(gate_bias, 4),
+        "w_p1": _blocks16(f.w_h[:, 3 * D :]), "b_p1": _bias16(f.b_h[3 * D :]),
+        "w_p2": _blocks16(f.w_prior, 2), "b_p2": _bias16(f.b_prior, 2),
+    }  # fmt: skip
+    head = [(_blocks16(w), _bias16(b)) for w, b in f.reward]
+    n = ckernels.MAX_HEAD
+    struct = ckernels.RSSMWeights(
+        D, S, U, A, *(t.data_ptr() for t in tensors.values()), len(head),
+        (ctypes.c_int64 * n)(*(w.shape[1] for w, _ in f.reward)),
+        (ctypes.c_void_p * n)(*(w.data_ptr() for w, _ in head)),
+        (ctypes.c_void_p * n)(*(b.data_ptr() for _, b in head)),
+        f.min_std,
+    )  # fmt: skip
+    for i, (w, b) in enumerate(head):
+        tensors[f"w_head{i}"], tensors[f"b_head{i}"] = w, b
+    packed = PackedWeights(tensors, struct)
+    f.packed["c"] = packed
+    return packed
+
+
+def _imagine_c(lib: ctypes.CDLL, f: FusedRSSM, h0: Tensor, z0: Tensor, actions: Tensor, noise: Tensor | None,
+               rewards: Tensor, feat: Tensor | None) -> None:
+    """All B rows in one ``rssm_imagine`` call: ``actions [B, H, A]``, ``noise [H, B, S]`` -> ``rewards [B, H]``
+    and, when given, ``feat [B, H, D + S]`` (every argument float32, contiguous where it is read as a block)."""
+    B, H, _ = actions.shape
+    w = ctypes.byref(pack_weights(f).struct)
+    work = torch.empty(int(lib.rssm_workspace(w, BLOCK_ROWS, H)))
+    n_ptr, n_st, n_ld = (None, 0, 0) if noise is None else (noise.data_ptr(), noise.stride(0), noise.stride(1))
+    f_ptr, f_st, f_ld = (None, 0, 0) if feat is None else (feat.data_ptr(), feat.stride(1), feat.stride(0))
+    lib.rssm_imagine(w, B, H, BLOCK_ROWS, h0.data_ptr(), h0.stride(0), z0.data_ptr(), z0.stride(0), actions.data_ptr(),
+                     n_ptr, n_st, n_ld, rewards.data_ptr(), rewards.stride(0), f_ptr, f_st, f_ld, work.data_ptr())
 
 
 def _kernels(kernels: bool | None, fused: FusedRSSM) -> ctypes.CDLL | None:
@@ -431,21 +456,21 @@ def imagine_rewards(
     with torch.inference_mode():
         actions = actions.to(device, torch.float32)
         h0, z0 = start.deter.to(device, torch.float32), start.stoch.to(device, torch.float32)
-        scratch = buffers(fused, C, H)
+        if noise is not None:
+            noise = noise.to(device, torch.float32)
         lib = _kernels(kernels, fused)
         if lib is not None:
-            h0, z0 = h0.contiguous(), z0.contiguous()
-            noise = None if noise is None else noise.to(device, torch.float32).contiguous()
-        for c0 in range(0, B, C):
-            rows = slice(c0, min(c0 + C, B))
-            buf = scratch.take(rows.stop - c0)
-            args = (fused, h0[rows], z0[rows], actions[rows], None if noise is None else noise[:, rows], buf,
-                    buf["feat"], rewards[rows], scratch.reward_steps)  # fmt: skip
-            if lib is None:
-                _chunk_rewards(*args)
-            else:
-                _chunk_rewards_c(lib, *args)
-            if feat_all is not None:
-                feat_all[rows].copy_(buf["feat"].transpose(0, 1))
+            h0, z0, actions = h0.contiguous(), z0.contiguous(), actions.contiguous()
+            noise = None if noise is None else noise.contiguous()
+            _imagine_c(lib, fused, h0, z0, actions, noise, rewards, feat_all)
+        else:
+            scratch = buffers(fused, C, H)
+            for c0 in range(0, B, C):
+                rows = slice(c0, min(c0 + C, B))
+                buf = scratch.take(rows.stop - c0)
+                _chunk_rewards(fused, h0[rows], z0[rows], actions[rows], None if noise is None else noise[:, rows], buf,
+                               buf["feat"], rewards[rows], scratch.reward_steps)  # fmt: skip
+                if feat_all is not None:
+                    feat_all[rows].copy_(buf["feat"].transpose(0, 1))
     states = None if feat_all is None else LatentState(feat_all[..., :D], feat_all[..., D:])
     return rewards, states

@@ -87,61 +87,232 @@ static inline float softplus_(float x) {
     return __builtin_fmaxf(x, 0.0f) + log_(1.0f + exp_(-__builtin_fabsf(x)));
 }
 
-/* x[i, :] = ELU(x[i, :] + b) for rows x cols; b may be NULL (no bias). */
-void bias_elu(float *restrict x, int64_t rows, int64_t cols, int64_t ld, const float *restrict b) {
-    for (int64_t i = 0; i < rows; i++) {
-        float *xi = x + i * ld;
-        if (b) {
-#pragma omp simd
-            for (int64_t j = 0; j < cols; j++) xi[j] = elu_(xi[j] + b[j]);
-        } else {
-#pragma omp simd
-            for (int64_t j = 0; j < cols; j++) xi[j] = elu_(xi[j]);
+/* ------------------------------------------------------------------------------------------------
+ * The whole imagination of a population in one call: the prior rollout and the reward head, as matmul
+ * micro-kernels whose epilogues apply the bias, GRU gates, ELU and prior sample while the output tile is
+ * still in registers or L1. A block of R rows is carried through all H steps, so its activations stay in
+ * L1/L2 and the weights (1.5 MB at PlaNet size) stream from L2.
+ *
+ * Why: timed alone, these matmul shapes run at the fp32 peak, but a step issued as separate library calls
+ * (matmul, then a pass over its output) streamed [rows, 800] intermediates through L2 and paid per-call and
+ * per-op overhead. Weights are packed once (world_model/fast.py, ``pack_rollout``) into 16-column blocks,
+ * K-major, so a micro-kernel reads them as one sequential stream; padded columns are zero. Each dot product
+ * is summed in k order; results agree with torch's to ~1e-6.
+ */
+typedef float v16 __attribute__((vector_size(64)));
+#define VL 16
+#define MR 12       /* rows per dense micro-tile: 12 x 2 vectors = 24 accumulators */
+#define MR_GRU 6    /* rows per GRU micro-tile: 6 x 3 gate vectors (+ n's other part) */
+#define MAX_HEAD 8  /* reward head layers */
+
+static inline v16 load16(const float *p) {
+    v16 v;
+    memcpy(&v, p, sizeof v);
+    return v;
+}
+
+static inline void store16(float *p, v16 v) { memcpy(p, &v, sizeof v); }
+
+typedef struct {
+    int64_t D, S, U, A;              /* deter, stoch, hidden width, action */
+    const float *w_x, *b_x;          /* [ceil(U/16)][S + A][16], [..16]: the GRU input layer on [z, a] */
+    const float *w_gx, *w_gh, *b_g;  /* [ceil(D/16)][U or D][48]: W_ih, W_hh's r, u, n columns of each 16-unit
+                                        block; [ceil(D/16)][64]: b_ih + b_hh for r and u, then b_ih_n, b_hh_n */
+    const float *w_p1, *b_p1;        /* [ceil(U/16)][D][16]: the prior's first layer */
+    const float *w_p2, *b_p2;        /* [ceil(S/16)][U][32]: its output layer, mean and raw-std columns */
+    int64_t n_head;                  /* reward head layers, input [h, z], ELU between, the last 1 wide */
+    int64_t head_width[MAX_HEAD];    /* their output widths */
+    const float *w_head[MAX_HEAD], *b_head[MAX_HEAD]; /* [ceil(width/16)][in][16], [..16] */
+    float min_std;
+} rssm_weights;
+
+static inline int64_t pad16(int64_t n) { return (n + VL - 1) / VL * VL; }
+
+/* acc[r][0:16 nv] (+)= a[r, :K] @ (B0, B1) for the MR rows of a (stride lda); B0/B1 are [K][ldb] streams. */
+static inline __attribute__((always_inline)) void tile_dense(const float *restrict a, int64_t lda, int64_t K,
+                                                             const float *restrict b0, const float *restrict b1,
+                                                             int64_t ldb, int nv, int init, float acc[MR][2 * VL]) {
+    v16 c0[MR], c1[MR];
+    for (int r = 0; r < MR; r++) {
+        c0[r] = init ? (v16){0} : load16(acc[r]);
+        c1[r] = init || nv == 1 ? (v16){0} : load16(acc[r] + VL);
+    }
+    for (int64_t k = 0; k < K; k++) {
+        v16 x0 = load16(b0 + k * ldb);
+        v16 x1 = nv == 2 ? load16(b1 + k * ldb) : x0;
+#pragma GCC unroll 12
+        for (int r = 0; r < MR; r++) {
+            float s = a[r * lda + k];
+            c0[r] += s * x0;
+            if (nv == 2) c1[r] += s * x1;
         }
+    }
+    for (int r = 0; r < MR; r++) {
+        store16(acc[r], c0[r]);
+        if (nv == 2) store16(acc[r] + VL, c1[r]);
     }
 }
 
-/* The GRU cell's gates (torch.nn.GRUCell, gate order r, u, n) from the two projections without bias:
- * gi = x W_ih [rows, 3D], gh = h W_hh [rows, 3D];
- * r = σ(gi_r + b_ih_r + gh_r + b_hh_r), u = σ(... u ...), n = tanh(gi_n + b_ih_n + r (gh_n + b_hh_n)),
- * h_out = (1 - u) n + u h_prev. */
-void gru_gates(const float *restrict gi, int64_t ld_gi, const float *restrict gh, int64_t ld_gh, const float *restrict b_ih,
-               const float *restrict b_hh, const float *restrict h_prev, int64_t ld_hp, float *restrict h_out, int64_t ld_ho,
-               int64_t rows, int64_t D) {
-    for (int64_t i = 0; i < rows; i++) {
-        const float *a = gi + i * ld_gi, *c = gh + i * ld_gh, *hp = h_prev + i * ld_hp;
-        float *ho = h_out + i * ld_ho;
-#pragma omp simd
-        for (int64_t j = 0; j < D; j++) {
-            float pr = a[j] + b_ih[j] + c[j] + b_hh[j];
-            float pu = a[D + j] + b_ih[D + j] + c[D + j] + b_hh[D + j];
-            float hn = c[2 * D + j] + b_hh[2 * D + j];
-            float xn = a[2 * D + j] + b_ih[2 * D + j];
-            float r = sigmoid_(pr), u = sigmoid_(pu);
-            float n = tanh_(xn + r * hn);
-            ho[j] = keep_nan(pr + pu + hn + xn + hp[j], n + u * (hp[j] - n));
-        }
-    }
-}
-
-/* The prior's sample from its output layer without bias, stats = p W [rows, 2S]:
- * mean = stats[:S] + b[:S], std = softplus(stats[S:] + b[S:]) + min_std, z = mean + std · noise
- * (z = mean when noise is NULL). */
-void prior_sample(const float *restrict stats, int64_t ld_s, const float *restrict b, const float *restrict noise, int64_t ld_n,
-                  float *restrict z, int64_t ld_z, int64_t rows, int64_t S, float min_std) {
-    for (int64_t i = 0; i < rows; i++) {
-        const float *s = stats + i * ld_s;
-        float *zi = z + i * ld_z;
-        if (noise) {
-            const float *e = noise + i * ld_n;
-#pragma omp simd
-            for (int64_t j = 0; j < S; j++) {
-                float mean = s[j] + b[j], raw = s[S + j] + b[S + j];
-                zi[j] = keep_nan(mean + raw + e[j], mean + (softplus_(raw) + min_std) * e[j]);
+/* out[r, :pad16(N)] = act(a1[r, :K1] @ W[:K1] + a2[r, :K2] @ W[K1:] + b) for R rows (a multiple of MR);
+ * W is packed [ceil(N/16)][K1 + K2][16]; act 1: ELU, 0: none. */
+static void dense_layer(const float *a1, int64_t ld1, int64_t K1, const float *a2, int64_t ld2, int64_t K2,
+                        const float *W, const float *b, int64_t N, int64_t R, int act, float *out, int64_t ldo) {
+    float acc[MR][2 * VL] __attribute__((aligned(64)));
+    const int64_t nb = (N + VL - 1) / VL, K = K1 + K2;
+    for (int64_t jb = 0; jb < nb; jb += 2) {
+        const int nv = jb + 1 < nb ? 2 : 1;
+        const float *b0 = W + jb * K * VL, *b1 = b0 + K * VL, *bias = b + jb * VL;
+        for (int64_t i = 0; i < R; i += MR) {
+            if (nv == 2) {
+                tile_dense(a1 + i * ld1, ld1, K1, b0, b1, VL, 2, 1, acc);
+                if (K2) tile_dense(a2 + i * ld2, ld2, K2, b0 + K1 * VL, b1 + K1 * VL, VL, 2, 0, acc);
+            } else {
+                tile_dense(a1 + i * ld1, ld1, K1, b0, b1, VL, 1, 1, acc);
+                if (K2) tile_dense(a2 + i * ld2, ld2, K2, b0 + K1 * VL, b1 + K1 * VL, VL, 1, 0, acc);
             }
-        } else {
+            for (int r = 0; r < MR; r++) {
+                float *o = out + (i + r) * ldo + jb * VL;
+                if (act) {
 #pragma omp simd
-            for (int64_t j = 0; j < S; j++) zi[j] = s[j] + b[j];
+                    for (int j = 0; j < nv * VL; j++) o[j] = elu_(acc[r][j] + bias[j]);
+                } else {
+#pragma omp simd
+                    for (int j = 0; j < nv * VL; j++) o[j] = acc[r][j] + bias[j];
+                }
+            }
+        }
+    }
+}
+
+/* One phase of the GRU's pre-activations for a 16-unit block and MR_GRU rows: acc[r] (4 vectors: r, u, n's x
+ * part, n's h part) += a[r, :K] @ W, W's three columns of each k being (r, u, n) and n's accumulator ``nx``
+ * (2: x part, 3: h part). Two phases (x then h) rather than one, so a phase's 38 KB of weights stays in L1
+ * across the row block's micro-tiles. */
+static inline __attribute__((always_inline)) void tile_gru(const float *restrict a, int64_t lda, int64_t K,
+                                                           const float *restrict wb, int nx, int init,
+                                                           float acc[][4 * VL]) {
+    v16 cr[MR_GRU], cu[MR_GRU], cn[MR_GRU];
+    for (int r = 0; r < MR_GRU; r++) {
+        cr[r] = init ? (v16){0} : load16(acc[r]);
+        cu[r] = init ? (v16){0} : load16(acc[r] + VL);
+        cn[r] = (v16){0};
+    }
+    for (int64_t k = 0; k < K; k++) {
+        v16 b0 = load16(wb + k * 48), b1 = load16(wb + k * 48 + 16), b2 = load16(wb + k * 48 + 32);
+#pragma GCC unroll 6
+        for (int r = 0; r < MR_GRU; r++) {
+            float s = a[r * lda + k];
+            cr[r] += s * b0;
+            cu[r] += s * b1;
+            cn[r] += s * b2;
+        }
+    }
+    for (int r = 0; r < MR_GRU; r++) {
+        store16(acc[r], cr[r]);
+        store16(acc[r] + VL, cu[r]);
+        store16(acc[r] + nx * VL, cn[r]);
+    }
+}
+
+static int64_t head_pad(const rssm_weights *w) {
+    int64_t m = VL;
+    for (int64_t l = 0; l < w->n_head; l++) m = pad16(w->head_width[l]) > m ? pad16(w->head_width[l]) : m;
+    return m;
+}
+
+/* Floats of scratch rssm_imagine needs for row blocks of R rows and horizon H. */
+int64_t rssm_workspace(const rssm_weights *w, int64_t R, int64_t H) {
+    return R * (2 * pad16(w->D) + 2 * pad16(w->U) + pad16(w->S) + 4 * VL + H * w->A + 2 * head_pad(w));
+}
+
+/* Imagine H prior steps from (h0, z0) under ``actions`` [rows][H][A] (contiguous), R rows (a multiple of
+ * MR) at a time, and predict their rewards:
+ * x_t = ELU([z_{t-1}, a_t] W_x + b_x); h_t = GRU(x_t, h_{t-1}); z_t = mean + (softplus(raw) + min_std) e_t
+ * with (mean, raw) = ELU(h_t W_p1 + b_p1) W_p2 + b_p2 (z_t = mean when noise is NULL); r_t = head([h_t, z_t]).
+ * noise [H][rows][S] (strides st_n, ld_n); writes rewards [rows][H] (row stride ld_r) and, when feat is not
+ * NULL, h_t, z_t into feat [H][rows][D + S] (strides st_f, ld_f). */
+void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, const float *restrict h0, int64_t ld_h0,
+                  const float *restrict z0, int64_t ld_z0, const float *restrict actions,
+                  const float *restrict noise, int64_t st_n, int64_t ld_n, float *restrict rewards, int64_t ld_r,
+                  float *restrict feat, int64_t st_f, int64_t ld_f, float *restrict work) {
+    const int64_t D = w->D, S = w->S, U = w->U, A = w->A;
+    const int64_t Dp = pad16(D), Up = pad16(U), Sp = pad16(S), Wp = head_pad(w);
+    float *hb[2] = {work, work + R * Dp};
+    float *xb = work + 2 * R * Dp, *pb = xb + R * Up, *zb = pb + R * Up;
+    float(*gacc)[4 * VL] = (float(*)[4 * VL])(zb + R * Sp);
+    float *ab = zb + R * Sp + R * 4 * VL, *yb[2] = {ab + R * H * A, ab + R * H * A + R * Wp};
+    float acc[MR][2 * VL] __attribute__((aligned(64)));
+    for (int64_t r0 = 0; r0 < rows; r0 += R) {
+        const int64_t m = rows - r0 < R ? rows - r0 : R; /* valid rows; the rest compute on zeros */
+        memset(work, 0, sizeof(float) * rssm_workspace(w, R, H));
+        for (int64_t r = 0; r < m; r++) {
+            memcpy(hb[0] + r * Dp, h0 + (r0 + r) * ld_h0, sizeof(float) * D);
+            memcpy(zb + r * Sp, z0 + (r0 + r) * ld_z0, sizeof(float) * S);
+            memcpy(ab + r * H * A, actions + (r0 + r) * H * A, sizeof(float) * H * A);
+        }
+        for (int64_t t = 0; t < H; t++) {
+            float *hp = hb[t & 1], *hn = hb[(t + 1) & 1];
+            dense_layer(zb, Sp, S, ab + t * A, H * A, A, w->w_x, w->b_x, U, R, 1, xb, Up);
+            /* h = GRU(x, h_prev) */
+            for (int64_t jb = 0; jb < Dp / VL; jb++) {
+                const float *wx = w->w_gx + jb * U * 48, *wh = w->w_gh + jb * D * 48, *b = w->b_g + jb * 64;
+                for (int64_t i = 0; i < R; i += MR_GRU) tile_gru(xb + i * Up, Up, U, wx, 2, 1, gacc + i);
+                for (int64_t i = 0; i < R; i += MR_GRU) {
+                    tile_gru(hp + i * Dp, Dp, D, wh, 3, 0, gacc + i);
+                    for (int r = 0; r < MR_GRU; r++) {
+                        const float *g = gacc[i + r], *hpr = hp + (i + r) * Dp + jb * VL;
+                        float *ho = hn + (i + r) * Dp + jb * VL;
+#pragma omp simd
+                        for (int j = 0; j < VL; j++) {
+                            float pr = g[j] + b[j], pu = g[VL + j] + b[VL + j];
+                            float xn = g[2 * VL + j] + b[2 * VL + j], hh = g[3 * VL + j] + b[3 * VL + j];
+                            float rr = sigmoid_(pr), u = sigmoid_(pu);
+                            float n = tanh_(xn + rr * hh);
+                            ho[j] = keep_nan(pr + pu + hh + xn + hpr[j], n + u * (hpr[j] - n));
+                        }
+                    }
+                }
+            }
+            dense_layer(hn, Dp, D, NULL, 0, 0, w->w_p1, w->b_p1, U, R, 1, pb, Up);
+            /* z = mean + (softplus(raw) + min_std) e */
+            for (int64_t sb = 0; sb < Sp / VL; sb++) {
+                const float *b0 = w->w_p2 + sb * U * 2 * VL, *b = w->b_p2 + sb * 2 * VL;
+                const int64_t n = S - sb * VL < VL ? S - sb * VL : VL;
+                for (int64_t i = 0; i < R; i += MR) {
+                    tile_dense(pb + i * Up, Up, U, b0, b0 + VL, 2 * VL, 2, 1, acc);
+                    for (int64_t r = 0; r < MR; r++) {
+                        float *zo = zb + (i + r) * Sp + sb * VL;
+                        const float *e = noise && i + r < m ? noise + t * st_n + (r0 + i + r) * ld_n + sb * VL : NULL;
+                        if (e) {
+#pragma omp simd
+                            for (int64_t j = 0; j < n; j++) {
+                                float mean = acc[r][j] + b[j], raw = acc[r][VL + j] + b[VL + j];
+                                zo[j] = keep_nan(mean + raw + e[j], mean + (softplus_(raw) + w->min_std) * e[j]);
+                            }
+                        } else {
+#pragma omp simd
+                            for (int64_t j = 0; j < n; j++) zo[j] = acc[r][j] + b[j];
+                        }
+                    }
+                }
+            }
+            /* the reward head on [h_t, z_t] */
+            const float *y = hn;
+            int64_t ld_y = Dp, K = D;
+            for (int64_t l = 0; l < w->n_head; l++) {
+                const int last = l == w->n_head - 1;
+                dense_layer(y, ld_y, K, l == 0 ? zb : NULL, Sp, l == 0 ? S : 0, w->w_head[l], w->b_head[l],
+                            w->head_width[l], R, !last, yb[l & 1], Wp);
+                y = yb[l & 1], ld_y = Wp, K = w->head_width[l];
+            }
+            for (int64_t r = 0; r < m; r++) rewards[(r0 + r) * ld_r + t] = y[r * Wp];
+            if (feat) {
+                for (int64_t r = 0; r < m; r++) {
+                    float *f = feat + t * st_f + (r0 + r) * ld_f;
+                    memcpy(f, hn + r * Dp, sizeof(float) * D);
+                    memcpy(f + D, zb + r * Sp, sizeof(float) * S);
+                }
+            }
         }
     }
 }
