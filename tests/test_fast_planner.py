@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import platform
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -194,6 +196,19 @@ def test_c_kernels_keep_nan_and_match_torch_activations() -> None:
         model.gru.weight_hh[3, 0] = float("nan")
     rewards, _ = fast.imagine_rewards(fast.fused_weights(model), start, actions, None, kernels=True)
     assert torch.isnan(rewards).all(), rewards
+
+
+@needs_kernels
+@pytest.mark.skipif(platform.machine() != "x86_64", reason="-mno-avx512f is an x86 flag")
+def test_c_kernels_portable_build_without_avx512(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
+    """The kernels' scalar fallback (what machines without AVX-512 run) is tested on this one too."""
+    monkeypatch.setenv("LATENT_MPC_CFLAGS", "-mno-avx512f")
+    monkeypatch.setenv("LATENT_MPC_CACHE", str(tmp_path))
+    monkeypatch.setattr(ckernels, "_state", {})
+    assert ckernels.load() is not None, ckernels.why_not()
+    for sample in (True, False):
+        test_c_kernels_equal_the_eager_fast_path(sample, 53, None)
+    test_c_kernels_keep_nan_and_match_torch_activations()
 
 
 def test_c_kernels_can_be_turned_off(monkeypatch: pytest.MonkeyPatch) -> None:

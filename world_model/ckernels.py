@@ -70,9 +70,14 @@ def _cpu_flags() -> str:
     return platform.processor()
 
 
+def flags() -> tuple[str, ...]:
+    """``FLAGS`` and the extra ones in ``$LATENT_MPC_CFLAGS`` (e.g. ``-mno-avx512f`` builds the portable path)."""
+    return FLAGS + tuple(os.environ.get("LATENT_MPC_CFLAGS", "").split())
+
+
 def _build(compiler: str) -> Path:
-    source = SOURCE.read_bytes()
-    key = hashlib.sha256(b"\0".join([source, " ".join(FLAGS).encode(), compiler.encode(), _cpu_flags().encode(),
+    source, cflags = SOURCE.read_bytes(), flags()
+    key = hashlib.sha256(b"\0".join([source, " ".join(cflags).encode(), compiler.encode(), _cpu_flags().encode(),
                                      platform.machine().encode()])).hexdigest()[:16]  # fmt: skip
     target = cache_dir() / f"kernels-{key}.so"
     if target.exists():
@@ -81,7 +86,7 @@ def _build(compiler: str) -> Path:
     fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=".kernels-", suffix=".so")
     os.close(fd)
     try:
-        proc = subprocess.run([compiler, *FLAGS, "-o", tmp, str(SOURCE)], capture_output=True, text=True, timeout=120)
+        proc = subprocess.run([compiler, *cflags, "-o", tmp, str(SOURCE)], capture_output=True, text=True, timeout=120)
         if proc.returncode != 0:
             raise RuntimeError(f"{compiler} failed: {proc.stderr.strip()[-500:]}")
         os.replace(tmp, target)

@@ -113,6 +113,89 @@ static inline v16 load16(const float *p) {
 
 static inline void store16(float *p, v16 v) { memcpy(p, &v, sizeof v); }
 
+/* The epilogues' activations on 16 lanes. With AVX-512, exp is roundscale + a degree-6 polynomial + scalef
+ * (no integer tricks, no clamps but the argument's), and 1/d is rcp14 + one Newton step (~1 ulp) instead
+ * of a division: together ~8 % of a PlaNet evaluation. Under -ffinite-math-only GCC may swap max/min
+ * operands, so NaN is restored by an integer test (keep_nan16), as in the scalar code. Without AVX-512,
+ * the scalar code above, vectorized by GCC. */
+#if defined(__AVX512F__)
+#include <immintrin.h>
+
+/* y, or probe where probe is NaN (an integer compare the compiler cannot fold away). */
+static inline __m512 keep_nan16(__m512 probe, __m512 y) {
+    __m512i bits = _mm512_and_si512(_mm512_castps_si512(probe), _mm512_set1_epi32(0x7fffffff));
+    return _mm512_mask_mov_ps(y, _mm512_cmpgt_epi32_mask(bits, _mm512_set1_epi32(0x7f800000)), probe);
+}
+
+static inline __m512 exp16(__m512 x) {
+    x = _mm512_min_ps(_mm512_set1_ps(88.0f), _mm512_max_ps(_mm512_set1_ps(-104.0f), x));
+    __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f)),
+                                    _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), x);
+    r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.12194440e-4f), r);
+    __m512 y = _mm512_set1_ps(1.9875691500e-4f);
+    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(1.3981999507e-3f));
+    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(8.3334519073e-3f));
+    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(4.1665795894e-2f));
+    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(1.6666665459e-1f));
+    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(5.0000001201e-1f));
+    y = _mm512_fmadd_ps(_mm512_mul_ps(y, r), r, _mm512_add_ps(r, _mm512_set1_ps(1.0f)));
+    return _mm512_scalef_ps(y, n);
+}
+
+/* 1 / (1 + e^-x); d >= 1 and finite, so rcp14 + Newton is exact to ~1 ulp. */
+static inline __m512 sigmoid16(__m512 x) {
+    __m512 d = _mm512_add_ps(_mm512_set1_ps(1.0f), exp16(_mm512_sub_ps(_mm512_setzero_ps(), x)));
+    __m512 y = _mm512_rcp14_ps(d);
+    return _mm512_fmadd_ps(_mm512_fnmadd_ps(d, y, _mm512_set1_ps(1.0f)), y, y);
+}
+
+/* o[:n] = ELU(a[:n] + b[:n]) (act) or a + b, n a multiple of 16. */
+static inline void bias_act(float *restrict o, const float *restrict a, const float *restrict b, int n, int act) {
+    for (int j = 0; j < n; j += VL) {
+        __m512 x = _mm512_add_ps(_mm512_loadu_ps(a + j), _mm512_loadu_ps(b + j));
+        if (act) { /* max(e^min(x, 0) - 1, x) */
+            __m512 e = exp16(_mm512_min_ps(_mm512_setzero_ps(), x));
+            x = keep_nan16(x, _mm512_max_ps(_mm512_sub_ps(e, _mm512_set1_ps(1.0f)), x));
+        }
+        _mm512_storeu_ps(o + j, x);
+    }
+}
+
+/* One 16-unit block of GRU outputs from its four pre-activation vectors g (r, u, n's x part, n's h part). */
+static inline void gru_out(float *restrict ho, const float *restrict g, const float *restrict b,
+                           const float *restrict hp) {
+    __m512 pr = _mm512_add_ps(_mm512_loadu_ps(g), _mm512_loadu_ps(b));
+    __m512 pu = _mm512_add_ps(_mm512_loadu_ps(g + VL), _mm512_loadu_ps(b + VL));
+    __m512 xn = _mm512_add_ps(_mm512_loadu_ps(g + 2 * VL), _mm512_loadu_ps(b + 2 * VL));
+    __m512 hh = _mm512_add_ps(_mm512_loadu_ps(g + 3 * VL), _mm512_loadu_ps(b + 3 * VL));
+    __m512 r = sigmoid16(pr), u = sigmoid16(pu), h = _mm512_loadu_ps(hp);
+    __m512 n2 = _mm512_mul_ps(_mm512_set1_ps(2.0f), _mm512_fmadd_ps(r, hh, xn));
+    __m512 n = _mm512_fmsub_ps(_mm512_set1_ps(2.0f), sigmoid16(n2), _mm512_set1_ps(1.0f)); /* tanh */
+    __m512 probe = _mm512_add_ps(_mm512_add_ps(pr, pu), _mm512_add_ps(_mm512_add_ps(xn, hh), h));
+    _mm512_storeu_ps(ho, keep_nan16(probe, _mm512_fmadd_ps(u, _mm512_sub_ps(h, n), n)));
+}
+#else
+static inline void bias_act(float *restrict o, const float *restrict a, const float *restrict b, int n, int act) {
+    if (act) {
+        for (int j = 0; j < n; j++) o[j] = elu_(a[j] + b[j]);
+    } else {
+        for (int j = 0; j < n; j++) o[j] = a[j] + b[j];
+    }
+}
+
+static inline void gru_out(float *restrict ho, const float *restrict g, const float *restrict b,
+                           const float *restrict hp) {
+    for (int j = 0; j < VL; j++) {
+        float pr = g[j] + b[j], pu = g[VL + j] + b[VL + j];
+        float xn = g[2 * VL + j] + b[2 * VL + j], hh = g[3 * VL + j] + b[3 * VL + j];
+        float r = sigmoid_(pr), u = sigmoid_(pu);
+        float n = tanh_(xn + r * hh);
+        ho[j] = keep_nan(pr + pu + hh + xn + hp[j], n + u * (hp[j] - n));
+    }
+}
+#endif
+
 typedef struct {
     int64_t D, S, U, A;              /* deter, stoch, hidden width, action */
     const float *w_x, *b_x;          /* [ceil(U/16)][S + A][16], [..16]: the GRU input layer on [z, a] */
@@ -170,16 +253,7 @@ static void dense_layer(const float *a1, int64_t ld1, int64_t K1, const float *a
                 tile_dense(a1 + i * ld1, ld1, K1, b0, b1, VL, 1, 1, acc);
                 if (K2) tile_dense(a2 + i * ld2, ld2, K2, b0 + K1 * VL, b1 + K1 * VL, VL, 1, 0, acc);
             }
-            for (int r = 0; r < MR; r++) {
-                float *o = out + (i + r) * ldo + jb * VL;
-                if (act) {
-#pragma omp simd
-                    for (int j = 0; j < nv * VL; j++) o[j] = elu_(acc[r][j] + bias[j]);
-                } else {
-#pragma omp simd
-                    for (int j = 0; j < nv * VL; j++) o[j] = acc[r][j] + bias[j];
-                }
-            }
+            for (int r = 0; r < MR; r++) bias_act(out + (i + r) * ldo + jb * VL, acc[r], bias, nv * VL, act);
         }
     }
 }
@@ -259,18 +333,8 @@ void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, con
                 for (int64_t i = 0; i < R; i += MR_GRU) tile_gru(xb + i * Up, Up, U, wx, 2, 1, gacc + i);
                 for (int64_t i = 0; i < R; i += MR_GRU) {
                     tile_gru(hp + i * Dp, Dp, D, wh, 3, 0, gacc + i);
-                    for (int r = 0; r < MR_GRU; r++) {
-                        const float *g = gacc[i + r], *hpr = hp + (i + r) * Dp + jb * VL;
-                        float *ho = hn + (i + r) * Dp + jb * VL;
-#pragma omp simd
-                        for (int j = 0; j < VL; j++) {
-                            float pr = g[j] + b[j], pu = g[VL + j] + b[VL + j];
-                            float xn = g[2 * VL + j] + b[2 * VL + j], hh = g[3 * VL + j] + b[3 * VL + j];
-                            float rr = sigmoid_(pr), u = sigmoid_(pu);
-                            float n = tanh_(xn + rr * hh);
-                            ho[j] = keep_nan(pr + pu + hh + xn + hpr[j], n + u * (hpr[j] - n));
-                        }
-                    }
+                    for (int r = 0; r < MR_GRU; r++)
+                        gru_out(hn + (i + r) * Dp + jb * VL, gacc[i + r], b, hp + (i + r) * Dp + jb * VL);
                 }
             }
             dense_layer(hn, Dp, D, NULL, 0, 0, w->w_p1, w->b_p1, U, R, 1, pb, Up);
