@@ -334,9 +334,14 @@ def _chunk_rewards(
     _reward_head(f, feat, buf, out, reward_steps, layer)
 
 
-#: Rows the C imagination carries through all H steps at a time (a multiple of its 12-row micro-tiles):
-#: 12-96 measured alike; 24 keeps a block's activations in L1.
-BLOCK_ROWS = 24
+#: Rows the C imagination carries through all H steps at a time: multiples of its 12-row micro-tiles, 12-96
+#: measured within 3 % (larger slightly faster); ``block_rows`` picks the one that pads B least.
+BLOCK_ROWS = (48, 36, 24, 12)
+
+
+def block_rows(batch: int) -> int:
+    """The row block for ``batch`` rows: the fewest padded rows, larger first among equals (B=100: 36, 108 rows)."""
+    return min(BLOCK_ROWS, key=lambda r: -(-batch // r) * r)
 
 
 def _blocks16(w: Tensor, groups: int = 1) -> Tensor:
@@ -404,10 +409,11 @@ def _imagine_c(lib: ctypes.CDLL, f: FusedRSSM, h0: Tensor, z0: Tensor, actions: 
     and, when given, ``feat [B, H, D + S]`` (every argument float32, contiguous where it is read as a block)."""
     B, H, _ = actions.shape
     w = ctypes.byref(pack_weights(f).struct)
-    work = torch.empty(int(lib.rssm_workspace(w, BLOCK_ROWS, H)))
+    R = block_rows(B)
+    work = torch.empty(int(lib.rssm_workspace(w, R, H)))
     n_ptr, n_st, n_ld = (None, 0, 0) if noise is None else (noise.data_ptr(), noise.stride(0), noise.stride(1))
     f_ptr, f_st, f_ld = (None, 0, 0) if feat is None else (feat.data_ptr(), feat.stride(1), feat.stride(0))
-    lib.rssm_imagine(w, B, H, BLOCK_ROWS, h0.data_ptr(), h0.stride(0), z0.data_ptr(), z0.stride(0), actions.data_ptr(),
+    lib.rssm_imagine(w, B, H, R, h0.data_ptr(), h0.stride(0), z0.data_ptr(), z0.stride(0), actions.data_ptr(),
                      n_ptr, n_st, n_ld, rewards.data_ptr(), rewards.stride(0), f_ptr, f_st, f_ld, work.data_ptr())
 
 

@@ -316,9 +316,14 @@ void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, con
     float(*gacc)[4 * VL] = (float(*)[4 * VL])(zb + R * Sp);
     float *ab = zb + R * Sp + R * 4 * VL, *yb[2] = {ab + R * H * A, ab + R * H * A + R * Wp};
     float acc[MR][2 * VL] __attribute__((aligned(64)));
+    memset(work, 0, sizeof(float) * rssm_workspace(w, R, H)); /* every buffer is written before it is read */
     for (int64_t r0 = 0; r0 < rows; r0 += R) {
         const int64_t m = rows - r0 < R ? rows - r0 : R; /* valid rows; the rest compute on zeros */
-        memset(work, 0, sizeof(float) * rssm_workspace(w, R, H));
+        if (m < R) { /* the last block's padding rows start from zeros (finite, no denormal garbage) */
+            memset(hb[0] + m * Dp, 0, sizeof(float) * (R - m) * Dp);
+            memset(zb + m * Sp, 0, sizeof(float) * (R - m) * Sp);
+            memset(ab + m * H * A, 0, sizeof(float) * (R - m) * H * A);
+        }
         for (int64_t r = 0; r < m; r++) {
             memcpy(hb[0] + r * Dp, h0 + (r0 + r) * ld_h0, sizeof(float) * D);
             memcpy(zb + r * Sp, z0 + (r0 + r) * ld_z0, sizeof(float) * S);
