@@ -74,7 +74,6 @@ def main(argv: list[str] | None = None) -> int:
         out = {"ours": pb.OurPlanner(model, belief, problem)}
         if ablation:
             out["eager"] = pb.OurPlanner(model, belief, problem, kernels=False)
-            out["one_chunk"] = pb.OurPlanner(model, belief, problem, chunk=None)
             out["unfused"] = pb.OurPlanner(model, belief, problem, fast=False)
         out["plain"] = pb.PlainLoopPlanner(model, belief, problem)
         if trl_version is not None:

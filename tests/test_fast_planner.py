@@ -181,6 +181,21 @@ def test_c_kernels_equal_the_eager_fast_path(sample: bool, B: int, chunk: int | 
 
 
 @needs_kernels
+def test_c_kernels_equal_the_eager_fast_path_at_planet_size() -> None:
+    """GRU 200, stochastic 30, hidden 200: 12.5 column blocks per layer, a 60-wide prior output, 6 actions."""
+    model = pb.planet_model(action_dim=6)
+    B, H_ = 61, 4
+    f, start = fast.fused_weights(model), pb.random_belief(model, B)
+    actions = torch.rand(B, H_, 6, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    noise = fast.draw_noise(B, H_, model.stoch_size, True, torch.Generator().manual_seed(3), torch.device("cpu"))
+    r0, s0 = fast.imagine_rewards(f, start, actions, noise, keep_states=True, kernels=False)
+    r1, s1 = fast.imagine_rewards(f, start, actions, noise, keep_states=True, kernels=True)
+    torch.testing.assert_close(r1, r0, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(s1.deter, s0.deter, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(s1.stoch, s0.stoch, rtol=1e-5, atol=1e-5)
+
+
+@needs_kernels
 def test_c_kernels_keep_nan_and_match_torch_activations() -> None:
     """Over a wide input range, and a NaN weight in the GRU gives NaN rewards (not finite garbage)."""
     model = small_model()
@@ -209,6 +224,16 @@ def test_c_kernels_portable_build_without_avx512(monkeypatch: pytest.MonkeyPatch
     for sample in (True, False):
         test_c_kernels_equal_the_eager_fast_path(sample, 53, None)
     test_c_kernels_keep_nan_and_match_torch_activations()
+
+
+def test_a_reward_head_too_deep_for_the_c_path_runs_eager() -> None:
+    torch.manual_seed(0)
+    model = RSSM("proprio", (3,), A, deter=24, stoch=6, hidden=20, layers=ckernels.MAX_HEAD, embed=8).eval()
+    start, actions = belief(model, 3), torch.zeros(3, H, A)
+    got, _ = fast.imagine_rewards(fast.fused_weights(model), start, actions, None)  # kernels=None: eager
+    torch.testing.assert_close(got, model.reward(model.imagine(start, actions, sample=False)), rtol=1e-5, atol=1e-5)
+    with pytest.raises(RuntimeError, match="reward head of at most 8 layers"):
+        fast.imagine_rewards(fast.fused_weights(model), start, actions, None, kernels=True)
 
 
 def test_c_kernels_can_be_turned_off(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -1,7 +1,15 @@
-"""The planner's hot path: the RSSM's prior rollout and reward head with fused weights, chunked for the cache.
+"""The planner's hot path: the RSSM's prior rollout and reward head, rearranged for speed.
 
 ``imagine_rewards(fused, start, actions, noise)`` computes exactly what ``model.reward(model.imagine(start,
-actions))`` computes (same noise, same arithmetic up to float rounding) but arranged for speed:
+actions))`` computes (same noise, same arithmetic up to float rounding) on one of two paths:
+
+**C** (float32 on the CPU, where ``world_model/kernels.c`` builds; ``ckernels``): the whole population in
+one call. Its weights are packed once (``pack_weights``) into 16-column, K-major blocks; matmul
+micro-kernels (12 rows x 32 columns of accumulators) apply the bias, ELU, GRU gates and the prior's sample
+in their epilogues while the tile is in registers; a block of 48 rows (``block_rows``) is carried through
+all H steps, reward head included, so its activations never leave L1/L2 (BENCHMARKS.md has the figures).
+
+**Eager** (any device, or no C compiler): torch ops on fused weights, in row chunks:
 
 * the action half of the GRU's input layer is applied to all H steps in one matmul before the loop
   (only the stochastic half, z_{t-1}, is left inside it). The input layer's ELU sits between it and the
@@ -11,20 +19,18 @@ actions))`` computes (same noise, same arithmetic up to float rounding) but arra
 * every op writes into buffers allocated once per call (``out=``, in-place activations), and h_t, z_t go
   straight into one ``[H, C, D + S]`` feature buffer, so the reward head reads it without a concat;
 * the candidates are processed in row chunks (``chunk`` rows, the whole horizon each), so the
-  elementwise work of a step stays in L2 cache instead of streaming ``[N, 600]`` tensors through memory
-  (measured 2-4x faster per element at 128-256 rows than at 1000, and the matmuls gain too);
+  elementwise work of a step stays in L2 cache instead of streaming ``[N, 600]`` tensors through memory;
 * the reward head runs once per chunk over all H steps, after the recurrent loop;
-* noise is drawn once up front (the same draw as ``RSSM.imagine``), nothing is read back to the host;
 * ELU and softplus are computed from vectorized exp/log passes (ATen's CPU ``elu`` and ``softplus``
   kernels measured 3x and 10x slower).
 
-``torch.compile`` was measured and does not pay here (CPU inductor, torch 2.13: 147 ms vs 131 ms eager for
-one PlaNet evaluation, plus ~25 s of compilation), so there is no compiled variant.
+On both, noise is drawn once up front (the same draw as ``RSSM.imagine``) and nothing is read back to the
+host. ``torch.compile`` was measured and does not pay here (CPU inductor, torch 2.13: 147 ms vs 131 ms eager
+for one PlaNet evaluation, plus ~25 s of compilation), so there is no compiled variant.
 
 ``fused_weights(model)`` builds the rearranged weights and caches them on the model's parameters'
 version counters, so an optimizer step (or ``load_state_dict``) invalidates the cache automatically.
-Device-agnostic: the same code runs on CUDA (where chunking matters less; ``chunk=None`` for one
-chunk); a CUDA-graphs capture is not implemented.
+On CUDA the eager path runs (``chunk=None`` for one chunk); a CUDA-graphs capture is not implemented.
 """
 
 from __future__ import annotations
@@ -33,7 +39,6 @@ import ctypes
 import math
 import threading
 import weakref
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
@@ -251,31 +256,6 @@ def elu_(x: Tensor, scratch: Tensor) -> Tensor:
     return torch.maximum(x, e, out=x)
 
 
-def _reward_head(
-    f: FusedRSSM,
-    feat: Tensor,
-    buf: dict[str, Tensor],
-    out: Tensor,
-    reward_steps: int,
-    layer: Callable[[Tensor, Tensor, Tensor, Tensor], None],
-) -> None:
-    """The reward head once over all H steps of a chunk, ``reward_steps`` steps' rows at a time:
-    ``feat [H, C, D + S] -> out [C, H]``; ``layer(y, W, b, hidden)`` writes ELU(y W + b) into ``hidden``."""
-    H, C, F_ = feat.shape
-    rows = feat.view(H * C, F_)
-    reward = buf["reward"]
-    block = reward_steps * C
-    for r0 in range(0, H * C, block):
-        y = rows[r0 : r0 + block]
-        for i, (w, b) in enumerate(f.reward[:-1]):
-            hidden = buf[f"hidden{i}"][: y.shape[0]]
-            layer(y, w, b, hidden)
-            y = hidden
-        w, b = f.reward[-1]
-        torch.addmm(b, y, w, out=reward[r0 : r0 + block])
-    out.copy_(reward.view(H, C).t())
-
-
 def _chunk_rewards(
     f: FusedRSSM,
     h0: Tensor,
@@ -287,9 +267,8 @@ def _chunk_rewards(
     out: Tensor,
     reward_steps: int,
 ) -> None:
-    """One chunk: start ``h0 [C, D]``, ``z0 [C, S]``, actions ``[C, H, A]``, noise ``[H, C, S]`` -> ``out [C, H]``.
-
-    Writes h_t, z_t into ``feat [H, C, D + S]``; ``buf`` holds the chunk's scratch tensors.
+    """The eager path, one chunk: start ``h0 [C, D]``, ``z0 [C, S]``, actions ``[C, H, A]``, noise ``[H, C, S]``
+    -> ``out [C, H]``. Writes h_t, z_t into ``feat [H, C, D + S]``; ``buf`` holds the chunk's scratch tensors.
     """
     C, H, A = actions.shape
     D, S, _, U = f.sizes
@@ -326,12 +305,17 @@ def _chunk_rewards(
             softplus_(stats[:, S:], std).add_(f.min_std)
             torch.addcmul(stats[:, :S], std, noise[t], out=z)
         h_prev, z_prev = h, z
-
-    def layer(y: Tensor, w: Tensor, b: Tensor, hidden: Tensor) -> None:
-        torch.addmm(b, y, w, out=hidden)
-        elu_(hidden, buf["scratch"])
-
-    _reward_head(f, feat, buf, out, reward_steps, layer)
+    # The reward head once over all H steps, reward_steps steps' rows at a time (their activations in L2).
+    rows, reward, block = feat.view(H * C, D + S), buf["reward"], reward_steps * C
+    for r0 in range(0, H * C, block):
+        y = rows[r0 : r0 + block]
+        for i, (w, b) in enumerate(f.reward[:-1]):
+            hidden = buf[f"hidden{i}"][: y.shape[0]]
+            torch.addmm(b, y, w, out=hidden)
+            y = elu_(hidden, buf["scratch"])
+        w, b = f.reward[-1]
+        torch.addmm(b, y, w, out=reward[r0 : r0 + block])
+    out.copy_(reward.view(H, C).t())
 
 
 #: Rows the C imagination carries through all H steps at a time: multiples of its 12-row micro-tiles, 12-96
@@ -375,9 +359,7 @@ def pack_weights(f: FusedRSSM) -> PackedWeights:
     hit = f.packed.get("c")
     if hit is not None:
         return hit
-    if len(f.reward) > ckernels.MAX_HEAD or f.reward[-1][0].shape[1] != 1:
-        raise UnsupportedModel(f"C kernels: the reward head must have at most {ckernels.MAX_HEAD} layers, the last "
-                               "one output")  # fmt: skip
+    assert len(f.reward) <= ckernels.MAX_HEAD, f"at most {ckernels.MAX_HEAD} reward layers, got {len(f.reward)}"
     D, S, A, U = f.sizes
     b_ih, b_hh = f.b_ih, f.b_h[: 3 * D]
     gate_bias = torch.cat([b_ih[: 2 * D] + b_hh[: 2 * D], b_ih[2 * D :], b_hh[2 * D :]])  # r, u summed; n's apart
@@ -418,11 +400,14 @@ def _imagine_c(lib: ctypes.CDLL, f: FusedRSSM, h0: Tensor, z0: Tensor, actions: 
 
 
 def _kernels(kernels: bool | None, fused: FusedRSSM) -> ctypes.CDLL | None:
-    """The C kernels if asked for and usable: float32 weights on the CPU (they read raw float32 memory)."""
-    if kernels is False or fused.w_h.device.type != "cpu" or fused.w_h.dtype != torch.float32:
+    """The C kernels if asked for and usable: float32 weights on the CPU (they read raw float32 memory) and a
+    reward head of at most ``ckernels.MAX_HEAD`` layers ending in one output."""
+    head_ok = len(fused.reward) <= ckernels.MAX_HEAD and fused.reward[-1][0].shape[1] == 1
+    if kernels is False or fused.w_h.device.type != "cpu" or fused.w_h.dtype != torch.float32 or not head_ok:
         if kernels:
-            raise RuntimeError(f"the fast path's C kernels need float32 CPU weights, got {fused.w_h.dtype} on "
-                               f"{fused.w_h.device}")
+            raise RuntimeError(f"the fast path's C kernels need float32 CPU weights and a reward head of at most "
+                               f"{ckernels.MAX_HEAD} layers, got {fused.w_h.dtype} on {fused.w_h.device}, "
+                               f"{len(fused.reward)} layers")  # fmt: skip
         return None
     lib = ckernels.load()
     if lib is None and kernels:
@@ -444,8 +429,8 @@ def imagine_rewards(
     Equals ``model.reward(model.imagine(start, actions))`` when ``noise [H, B, S]`` is the draw
     ``imagine`` would make (``draw_noise``), or None for the prior mean. ``chunk`` rows are imagined at a
     time (None: all at once). With ``keep_states`` the imagined states ``[B, H]`` are returned too.
-    ``kernels``: use the C kernels (``world_model.ckernels``) on the CPU; None: when they load, False: never
-    (eager torch; True raises if they cannot be loaded).
+    ``kernels``: use the C path (``world_model.ckernels``) on the CPU; None: when it loads, False: never
+    (eager torch; True raises if it cannot be loaded). ``chunk`` only matters on the eager path.
     """
     D, S, A, _ = fused.sizes
     B, H = actions.shape[:2]

@@ -1,12 +1,14 @@
-/* Fused elementwise kernels of the planner's hot path (world_model/fast.py), loaded through ctypes.
+/* The planner's hot path in C (world_model/fast.py's C path), loaded through ctypes (world_model/ckernels.py).
  *
- * Each kernel replaces 4-8 eager torch passes (bias broadcast copy, clamp, exp, sub, max, ...) by one
- * pass over the rows while they are in cache. exp and log are Cephes-style polynomials written so the
- * compiler vectorizes them (libm's expf/logf are scalar calls unless -ffast-math). GCC only if-converts
- * the clamps and selects under -ffinite-math-only -fno-signed-zeros (no reassociation: the polynomials
- * are evaluated as written), so NaN is handled by bit tests the compiler cannot fold: a NaN (or an
- * inf - inf) among a kernel's inputs gives NaN outputs, which the MPC's non-finite check relies on.
- * Accuracy: exp within ~2 ulp, so activations agree with torch's to ~1e-6.
+ * rssm_imagine runs a whole population's imagination, prior rollout and reward head, as matmul
+ * micro-kernels over packed weights with the elementwise work fused into their epilogues (see below).
+ * exp and log are Cephes-style polynomials: the scalar versions here are written so the compiler
+ * vectorizes them (libm's expf/logf are scalar calls unless -ffast-math); with AVX-512 the epilogues use
+ * intrinsic versions. GCC only if-converts the clamps and selects under -ffinite-math-only
+ * -fno-signed-zeros (no reassociation: the polynomials are evaluated as written), so NaN is handled by
+ * integer tests the compiler cannot fold: a NaN (or an inf - inf) among the inputs gives NaN outputs,
+ * which the MPC's non-finite check relies on. Accuracy: exp within ~2 ulp, so activations agree with
+ * torch's to ~1e-6.
  *
  * All matrices are row-major float32 with a row stride (ld, in elements) of their own.
  */

@@ -4,11 +4,11 @@ Every contender solves the same planning problem, PlaNet's CEM through an RSSM f
 sample N action sequences of H steps from N(μ, σ²) clipped to [-1, 1], imagine them, refit μ, σ to the
 top K by predicted return, I times, return the first action of the final mean.
 
-* ``ours``: ``planner.MPC`` + CEM + ``LatentEvaluator`` on the fast path (``world_model.fast``, with its
-  C kernels where they build);
+* ``ours``: ``planner.MPC`` + CEM + ``LatentEvaluator`` on the fast path (``world_model.fast``: its C path
+  where kernels.c builds);
 * ``unfused``: the same planner with ``LatentEvaluator(fast=False)`` (``RSSM.imagine`` then one reward
-  call), ``eager``: the fast path with torch's elementwise ops instead of the C kernels, and
-  ``one_chunk``: the fast path without row chunking, to show what each change buys;
+  call) and ``eager``: the fast path in torch ops (fused weights, row chunks, no C), to show what each
+  step buys;
 * ``plain``: the textbook loop, step by step through the model's modules with the reward summed
   per step (what REFERENCE.md measured at 0.63-0.67 of the matmul peak);
 * ``torchrl``: TorchRL's ``CEMPlanner`` driving the same modules as a ``ModelBasedEnvBase`` with a
