@@ -2,7 +2,7 @@
 
 A PlaNet-style RSSM (GRU deterministic state + Gaussian stochastic state, encoder, decoder,
 reward head) trained on stored trajectories, whose latent evaluator imagines N candidate futures
-in one batch (``fast``: fused weights, row chunks and C kernels from ``kernels.c``, built on first
+in one batch (``fast``: the whole imagination as fused matmul kernels in ``kernels.c``, built on first
 use by ``ckernels``, with a plain-torch fallback); MuJoCo itself as a ground-truth evaluator; and
 analytic toy worlds (LQR, point mass) with known optima for tests. Imports ``planner`` (the
 protocol it implements), never ``data``.

@@ -38,9 +38,9 @@ class LatentEvaluator:
         sample: sample the prior's stochastic state (PlaNet); False follows its mean (needs m = 1).
         seed: seeds the evaluator's own generator for the sampling noise.
         fast: imagine with ``world_model.fast`` (same results up to float rounding); False: ``RSSM.imagine``.
-        chunk: rows imagined at a time on the fast path (None: all at once).
-        kernels: the fast path's fused C kernels on the CPU (``world_model.ckernels``): None when they
-            build here, False never (eager torch).
+        chunk: rows imagined at a time on the fast path's eager (torch) path (None: all at once).
+        kernels: the fast path's C path on the CPU (``world_model.ckernels``): None when it builds here,
+            False never (eager torch).
     """
 
     def __init__(

@@ -369,7 +369,9 @@ def pack_weights(f: FusedRSSM) -> PackedWeights:
         "w_p1": _blocks16(f.w_h[:, 3 * D :]), "b_p1": _bias16(f.b_h[3 * D :]),
         "w_p2": _blocks16(f.w_prior, 2), "b_p2": _bias16(f.b_prior, 2),
     }  # fmt: skip
-    head = [(_blocks16(w), _bias16(b)) for w, b in f.reward]
+    # the last layer (one output), when not also the first, is a dot product per row in kernels.c: a plain vector
+    head = [(_blocks16(w) if i == 0 or i < len(f.reward) - 1 else F.pad(w[:, 0], (0, -w.shape[0] % 16)), _bias16(b))
+            for i, (w, b) in enumerate(f.reward)]  # fmt: skip
     n = ckernels.MAX_HEAD
     struct = ckernels.RSSMWeights(
         D, S, U, A, *(t.data_ptr() for t in tensors.values()), len(head),

@@ -207,7 +207,8 @@ typedef struct {
     const float *w_p2, *b_p2;        /* [ceil(S/16)][U][32]: its output layer, mean and raw-std columns */
     int64_t n_head;                  /* reward head layers, input [h, z], ELU between, the last 1 wide */
     int64_t head_width[MAX_HEAD];    /* their output widths */
-    const float *w_head[MAX_HEAD], *b_head[MAX_HEAD]; /* [ceil(width/16)][in][16], [..16] */
+    const float *w_head[MAX_HEAD], *b_head[MAX_HEAD]; /* [ceil(width/16)][in][16], [..16]; the last layer,
+                                                         when not the first: [pad16(in)] (see dense_layer) */
     float min_std;
 } rssm_weights;
 
@@ -239,9 +240,22 @@ static inline __attribute__((always_inline)) void tile_dense(const float *restri
 }
 
 /* out[r, :pad16(N)] = act(a1[r, :K1] @ W[:K1] + a2[r, :K2] @ W[K1:] + b) for R rows (a multiple of MR);
- * W is packed [ceil(N/16)][K1 + K2][16]; act 1: ELU, 0: none. */
+ * W is packed [ceil(N/16)][K1 + K2][16]; act 1: ELU, 0: none. One output without a second input (the
+ * reward head's last layer) is a dot product per row instead, W then being [pad16(K1)]: a 16-column tile
+ * would do 16x its multiply-adds (0.8 % of a PlaNet transition). It reads a1's row padding, which the
+ * buffers keep finite, against W's zero padding. */
 static void dense_layer(const float *a1, int64_t ld1, int64_t K1, const float *a2, int64_t ld2, int64_t K2,
                         const float *W, const float *b, int64_t N, int64_t R, int act, float *out, int64_t ldo) {
+    if (N == 1 && K2 == 0 && !act) {
+        for (int64_t r = 0; r < R; r++) {
+            v16 sum = {0};
+            for (int64_t k = 0; k < K1; k += VL) sum += load16(a1 + r * ld1 + k) * load16(W + k);
+            float y = b[0];
+            for (int j = 0; j < VL; j++) y += sum[j];
+            out[r * ldo] = y;
+        }
+        return;
+    }
     float acc[MR][2 * VL] __attribute__((aligned(64)));
     const int64_t nb = (N + VL - 1) / VL, K = K1 + K2;
     for (int64_t jb = 0; jb < nb; jb += 2) {
