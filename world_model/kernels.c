@@ -115,9 +115,9 @@ static inline v16 load16(const float *p) {
 
 static inline void store16(float *p, v16 v) { memcpy(p, &v, sizeof v); }
 
-/* The epilogues' activations on 16 lanes. With AVX-512, exp is roundscale + a degree-6 polynomial + scalef
+/* The epilogues' activations on 16 lanes. With AVX-512, exp is roundscale + exp_'s polynomial + scalef
  * (no integer tricks, no clamps but the argument's), and 1/d is rcp14 + one Newton step (~1 ulp) instead
- * of a division: together ~8 % of a PlaNet evaluation. Under -ffinite-math-only GCC may swap max/min
+ * of a division: a PlaNet evaluation ~5 % faster. Under -ffinite-math-only GCC may swap max/min
  * operands, so NaN is restored by an integer test (keep_nan16), as in the scalar code. Without AVX-512,
  * the scalar code above, vectorized by GCC. */
 #if defined(__AVX512F__)
