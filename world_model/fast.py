@@ -88,7 +88,7 @@ class FusedRSSM:
     scratch: dict = field(default_factory=dict, compare=False, repr=False)
     """Cached scratch buffers by (chunk, horizon, thread), see ``buffers``."""
     packed: dict = field(default_factory=dict, compare=False, repr=False)
-    """The weights packed for the C rollout (``pack_rollout``), built on first use."""
+    """The weights packed for the C path (``pack_weights``), built on first use."""
 
     @property
     def sizes(self) -> tuple[int, int, int, int]:

@@ -97,7 +97,7 @@ static inline float softplus_(float x) {
  *
  * Why: timed alone, these matmul shapes run at the fp32 peak, but a step issued as separate library calls
  * (matmul, then a pass over its output) streamed [rows, 800] intermediates through L2 and paid per-call and
- * per-op overhead. Weights are packed once (world_model/fast.py, ``pack_rollout``) into 16-column blocks,
+ * per-op overhead. Weights are packed once (world_model/fast.py, ``pack_weights``) into 16-column blocks,
  * K-major, so a micro-kernel reads them as one sequential stream; padded columns are zero. Each dot product
  * is summed in k order; results agree with torch's to ~1e-6.
  */
