@@ -181,6 +181,24 @@ def test_c_kernels_equal_the_eager_fast_path(sample: bool, B: int, chunk: int | 
 
 
 @needs_kernels
+@pytest.mark.parametrize("threads", [2, 3])
+def test_c_kernels_split_rows_over_torch_threads(threads: int) -> None:
+    """With several torch threads the row blocks run as ranges on a pool: the same numbers as one call."""
+    model, B = small_model(), 48 * 4 + 12 * 3 + 5  # 5 blocks of 48 rows, split unevenly
+    f, start = fast.fused_weights(model), belief(model, B)
+    actions = torch.rand(B, H, A, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    noise = fast.draw_noise(B, H, model.stoch_size, True, torch.Generator().manual_seed(3), torch.device("cpu"))
+    r1, s1 = fast.imagine_rewards(f, start, actions, noise, keep_states=True, kernels=True)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        r2, s2 = fast.imagine_rewards(f, start, actions, noise, keep_states=True, kernels=True)
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(r2, r1) and torch.equal(s2.deter, s1.deter) and torch.equal(s2.stoch, s1.stoch)
+
+
+@needs_kernels
 def test_c_kernels_equal_the_eager_fast_path_at_planet_size() -> None:
     """GRU 200, stochastic 30, hidden 200: 12.5 column blocks per layer, a 60-wide prior output, 6 actions."""
     model = pb.planet_model(action_dim=6)

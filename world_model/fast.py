@@ -39,6 +39,7 @@ import ctypes
 import math
 import threading
 import weakref
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import torch
@@ -323,9 +324,15 @@ def _chunk_rewards(
 BLOCK_ROWS = (48, 36, 24, 12)
 
 
-def block_rows(batch: int) -> int:
-    """The row block for ``batch`` rows: the fewest padded rows, larger first among equals (B=100: 36, 108 rows)."""
-    return min(BLOCK_ROWS, key=lambda r: -(-batch // r) * r)
+def block_rows(batch: int, threads: int = 1) -> int:
+    """The row block for ``batch`` rows split over ``threads``: the fewest rows (padding included) on the busiest
+    thread, larger blocks first among equals (B=100: 36 on one thread, 108 rows; 12 on two, 60 rows each)."""
+
+    def busiest(r: int) -> int:
+        blocks = math.ceil(batch / r)
+        return math.ceil(blocks / threads) * r
+
+    return min(BLOCK_ROWS, key=busiest)
 
 
 def _blocks16(w: Tensor, groups: int = 1) -> Tensor:
@@ -387,18 +394,45 @@ def pack_weights(f: FusedRSSM) -> PackedWeights:
     return packed
 
 
+_POOL: dict[int, ThreadPoolExecutor] = {}  # threads -> the pool that runs the C path's other row ranges
+
+
 def _imagine_c(lib: ctypes.CDLL, f: FusedRSSM, h0: Tensor, z0: Tensor, actions: Tensor, noise: Tensor | None,
                rewards: Tensor, feat: Tensor | None) -> None:
-    """All B rows in one ``rssm_imagine`` call: ``actions [B, H, A]``, ``noise [H, B, S]`` -> ``rewards [B, H]``
-    and, when given, ``feat [B, H, D + S]`` (every argument float32, contiguous where it is read as a block)."""
+    """All B rows through ``rssm_imagine``: ``actions [B, H, A]``, ``noise [H, B, S]`` -> ``rewards [B, H]`` and,
+    when given, ``feat [B, H, D + S]`` (every argument float32, contiguous where it is read as a block).
+
+    Rows are independent, so with ``torch.get_num_threads()`` > 1 the row blocks are split into that many
+    ranges, one call each on a thread pool (ctypes releases the GIL): the C path uses the cores torch would."""
     B, H, _ = actions.shape
     w = ctypes.byref(pack_weights(f).struct)
-    R = block_rows(B)
-    work = torch.empty(int(lib.rssm_workspace(w, R, H)))
-    n_ptr, n_st, n_ld = (None, 0, 0) if noise is None else (noise.data_ptr(), noise.stride(0), noise.stride(1))
-    f_ptr, f_st, f_ld = (None, 0, 0) if feat is None else (feat.data_ptr(), feat.stride(1), feat.stride(0))
-    lib.rssm_imagine(w, B, H, R, h0.data_ptr(), h0.stride(0), z0.data_ptr(), z0.stride(0), actions.data_ptr(),
-                     n_ptr, n_st, n_ld, rewards.data_ptr(), rewards.stride(0), f_ptr, f_st, f_ld, work.data_ptr())
+    R = block_rows(B, torch.get_num_threads())
+    work_floats = int(lib.rssm_workspace(w, R, H))
+
+    def run(r0: int, r1: int) -> None:
+        n = None if noise is None else noise[:, r0:r1]
+        ft = None if feat is None else feat[r0:r1]
+        n_ptr, n_st, n_ld = (None, 0, 0) if n is None else (n.data_ptr(), n.stride(0), n.stride(1))
+        f_ptr, f_st, f_ld = (None, 0, 0) if ft is None else (ft.data_ptr(), ft.stride(1), ft.stride(0))
+        work = torch.empty(work_floats)  # held until the call returns: C only gets its address
+        lib.rssm_imagine(w, r1 - r0, H, R, h0[r0].data_ptr(), h0.stride(0), z0[r0].data_ptr(), z0.stride(0),
+                         actions[r0].data_ptr(), n_ptr, n_st, n_ld, rewards[r0].data_ptr(), rewards.stride(0), f_ptr,
+                         f_st, f_ld, work.data_ptr())  # fmt: skip
+
+    blocks = -(-B // R)
+    threads = min(torch.get_num_threads(), blocks)
+    if threads <= 1:
+        run(0, B)
+        return
+    pool = _POOL.get(threads)
+    if pool is None:
+        pool = _POOL[threads] = ThreadPoolExecutor(threads - 1, thread_name_prefix="latent-mpc-c")
+    edges = [min(B, R * (blocks * i // threads)) for i in range(threads + 1)]
+    ranges = [(r0, r1) for r0, r1 in zip(edges[:-1], edges[1:], strict=True) if r1 > r0]
+    jobs = [pool.submit(run, r0, r1) for r0, r1 in ranges[1:]]
+    run(*ranges[0])  # this thread takes the first range
+    for job in jobs:
+        job.result()
 
 
 def _kernels(kernels: bool | None, fused: FusedRSSM) -> ctypes.CDLL | None:
