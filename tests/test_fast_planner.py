@@ -168,7 +168,7 @@ needs_kernels = pytest.mark.skipif(ckernels.load() is None, reason=f"C kernels u
 @pytest.mark.parametrize("sample", [True, False])
 @pytest.mark.parametrize(("B", "chunk"), [(17, None), (17, 7), (53, None)])
 def test_c_kernels_equal_the_eager_fast_path(sample: bool, B: int, chunk: int | None) -> None:
-    """Sizes that are not multiples of the kernel's 16-column blocks, nor B of its 24-row blocks."""
+    """Sizes that are not multiples of the kernel's 16-column blocks, nor B of its 12-row micro-tiles."""
     model = small_model()
     f, start = fast.fused_weights(model), belief(model, B)
     actions = torch.rand(B, H, A, generator=torch.Generator().manual_seed(2)) * 2 - 1
@@ -184,7 +184,7 @@ def test_c_kernels_equal_the_eager_fast_path(sample: bool, B: int, chunk: int | 
 @pytest.mark.parametrize("threads", [2, 3])
 def test_c_kernels_split_rows_over_torch_threads(threads: int) -> None:
     """With several torch threads the row blocks run as ranges on a pool: the same numbers as one call."""
-    model, B = small_model(), 48 * 4 + 12 * 3 + 5  # 5 blocks of 48 rows, split unevenly
+    model, B = small_model(), 233  # 2 threads: 2 blocks of 120 rows; 3: 3 of 84 (the last one short)
     f, start = fast.fused_weights(model), belief(model, B)
     actions = torch.rand(B, H, A, generator=torch.Generator().manual_seed(2)) * 2 - 1
     noise = fast.draw_noise(B, H, model.stoch_size, True, torch.Generator().manual_seed(3), torch.device("cpu"))

@@ -319,20 +319,22 @@ def _chunk_rewards(
     out.copy_(reward.view(H, C).t())
 
 
-#: Rows the C imagination carries through all H steps at a time: multiples of its 12-row micro-tiles, 12-96
-#: measured within 3 % (larger slightly faster); ``block_rows`` picks the one that pads B least.
-BLOCK_ROWS = (48, 36, 24, 12)
+#: Rows the C imagination carries through all H steps at a time, largest first: multiples of its 12-row
+#: micro-tiles. More rows reuse each weight panel from L1 over more micro-tiles: at N=1000, 168-504 rows
+#: measured 2-3 % faster than 48 (padding alike); beyond 252 the block's activations outgrow L2.
+BLOCK_ROWS = tuple(range(252, 0, -12))
 
 
 def block_rows(batch: int, threads: int = 1) -> int:
-    """The row block for ``batch`` rows split over ``threads``: the fewest rows (padding included) on the busiest
-    thread, larger blocks first among equals (B=100: 36 on one thread, 108 rows; 12 on two, 60 rows each)."""
+    """The row block for ``batch`` rows split over ``threads``: the largest whose busiest thread computes at most
+    1 % more rows (padding included) than the best choice would (B=1000: 252, 4 blocks, 1008 rows; B=100: one
+    block of 108, or on two threads two of 60; B=4000: 252, 0.6 % padding, over 24 with 0.2 %)."""
 
     def busiest(r: int) -> int:
-        blocks = math.ceil(batch / r)
-        return math.ceil(blocks / threads) * r
+        return math.ceil(math.ceil(batch / r) / threads) * r
 
-    return min(BLOCK_ROWS, key=busiest)
+    least = min(busiest(r) for r in BLOCK_ROWS)
+    return next(r for r in BLOCK_ROWS if busiest(r) <= 1.01 * least)
 
 
 def _blocks16(w: Tensor, groups: int = 1) -> Tensor:
