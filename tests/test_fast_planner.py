@@ -199,6 +199,22 @@ def test_c_kernels_split_rows_over_torch_threads(threads: int) -> None:
 
 
 @needs_kernels
+@pytest.mark.parametrize("deter", [5, 27, 32, 40])
+def test_c_kernels_equal_the_eager_fast_path_at_other_gru_sizes(deter: int) -> None:
+    """GRU widths under one 16-unit block, with a last block 11 or 8 wide, and a multiple of 16."""
+    torch.manual_seed(0)
+    model = RSSM("proprio", (3,), A, deter=deter, stoch=6, hidden=20, layers=2, embed=8).eval()
+    B = 29
+    f, start = fast.fused_weights(model), belief(model, B)
+    actions = torch.rand(B, H, A, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    noise = fast.draw_noise(B, H, model.stoch_size, True, torch.Generator().manual_seed(3), torch.device("cpu"))
+    r0, s0 = fast.imagine_rewards(f, start, actions, noise, keep_states=True, kernels=False)
+    r1, s1 = fast.imagine_rewards(f, start, actions, noise, keep_states=True, kernels=True)
+    torch.testing.assert_close(r1, r0, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(s1.deter, s0.deter, rtol=1e-5, atol=1e-5)
+
+
+@needs_kernels
 def test_c_kernels_equal_the_eager_fast_path_at_planet_size() -> None:
     """GRU 200, stochastic 30, hidden 200: 12.5 column blocks per layer, a 60-wide prior output, 6 actions."""
     model = pb.planet_model(action_dim=6)
