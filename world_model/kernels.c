@@ -115,7 +115,7 @@ static inline v16 load16(const float *p) {
 
 static inline void store16(float *p, v16 v) { memcpy(p, &v, sizeof v); }
 
-/* The epilogues' activations on 16 lanes. With AVX-512, exp is roundscale + exp_'s polynomial + scalef
+/* The epilogues' activations on 16 lanes. With AVX-512, exp is roundscale + a polynomial + scalef
  * (no integer tricks, no clamps but the argument's), and 1/d is rcp14 + one Newton step (~1 ulp) instead
  * of a division: a PlaNet evaluation ~5 % faster. Under -ffinite-math-only GCC may swap max/min
  * operands, so NaN is restored by an integer test (keep_nan16), as in the scalar code. Without AVX-512,
@@ -135,13 +135,15 @@ static inline __m512 exp16(__m512 x) {
                                     _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
     __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), x);
     r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.12194440e-4f), r);
-    __m512 y = _mm512_set1_ps(1.9875691500e-4f);
-    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(1.3981999507e-3f));
-    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(8.3334519073e-3f));
-    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(4.1665795894e-2f));
-    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(1.6666665459e-1f));
-    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(5.0000001201e-1f));
-    y = _mm512_fmadd_ps(_mm512_mul_ps(y, r), r, _mm512_add_ps(r, _mm512_set1_ps(1.0f)));
+    /* e^r on |r| <= ln2/2 by a degree-6 minimax polynomial (Lawson fit of the relative error: 1.9e-9, ~1.6
+     * ulp after float32 rounding), in Horner form: two fewer ops than exp_'s Cephes form, as accurate */
+    __m512 y = _mm512_set1_ps(1.383683062158525e-3f);
+    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(8.374815806746483e-3f));
+    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(4.166822507977486e-2f));
+    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(1.6666419804096222e-1f));
+    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(4.9999991059303284e-1f));
+    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(1.0f));
+    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(1.0f));
     return _mm512_scalef_ps(y, n);
 }
 
