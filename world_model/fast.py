@@ -6,7 +6,7 @@ actions))`` computes (same noise, same arithmetic up to float rounding) on one o
 **C** (float32 on the CPU, where ``world_model/kernels.c`` builds; ``ckernels``): the whole population in
 one call. Its weights are packed once (``pack_weights``) into 16-column, K-major blocks; matmul
 micro-kernels (12 rows x 32 columns of accumulators) apply the bias, ELU, GRU gates and the prior's sample
-in their epilogues while the tile is in registers; a block of 48 rows (``block_rows``) is carried through
+in their epilogues while the tile is in registers; a block of up to 252 rows (``block_rows``) is carried through
 all H steps, reward head included, so its activations never leave L1/L2 (BENCHMARKS.md has the figures).
 
 **Eager** (any device, or no C compiler): torch ops on fused weights, in row chunks:
