@@ -319,16 +319,17 @@ def _chunk_rewards(
     out.copy_(reward.view(H, C).t())
 
 
-#: Rows the C imagination carries through all H steps at a time, largest first: multiples of its 12-row
-#: micro-tiles. More rows reuse each weight panel from L1 over more micro-tiles: at N=1000, 168-504 rows
-#: measured 2-3 % faster than 48 (padding alike); beyond 252 the block's activations outgrow L2.
-BLOCK_ROWS = tuple(range(252, 0, -12))
+#: Rows the C imagination carries through all H steps at a time, largest first: multiples of 4 (its micro-
+#: tiles are 12 and 6 rows, a block's last ones 8/4 and 4/2). More rows reuse each weight panel from L1 over
+#: more micro-tiles: at N=1000, 168-504 rows measured 2-3 % faster than 48 (padding alike); beyond 252 the
+#: block's activations outgrow L2.
+BLOCK_ROWS = tuple(range(252, 0, -4))
 
 
 def block_rows(batch: int, threads: int = 1) -> int:
     """The row block for ``batch`` rows split over ``threads``: the largest whose busiest thread computes at most
     1 % more rows (padding included) than the best choice would (B=1000: 252, 4 blocks, 1008 rows; B=100: one
-    block of 108, or on two threads two of 60; B=4000: 252, 0.6 % padding, over 24 with 0.2 %)."""
+    block of 100, or on two threads two of 52; B=4000: 252, 0.8 % padding, over 200 with none)."""
 
     def busiest(r: int) -> int:
         return math.ceil(math.ceil(batch / r) / threads) * r

@@ -103,8 +103,8 @@ static inline float softplus_(float x) {
  */
 typedef float v16 __attribute__((vector_size(64)));
 #define VL 16
-#define MR 12       /* rows per dense micro-tile: 12 x 2 vectors = 24 accumulators */
-#define MR_GRU 6    /* rows per GRU micro-tile: 6 x 3 gate vectors (+ n's other part) */
+#define MR 12       /* rows per dense micro-tile: 12 x 2 vectors = 24 accumulators (a block's last: 8 or 4) */
+#define MR_GRU 6    /* rows per GRU micro-tile: 6 x 3 gate vectors (+ n's other part) (last: 4 or 2) */
 #define MAX_HEAD 8  /* reward head layers */
 
 static inline v16 load16(const float *p) {
@@ -216,12 +216,14 @@ typedef struct {
 
 static inline int64_t pad16(int64_t n) { return (n + VL - 1) / VL * VL; }
 
-/* acc[r][0:16 nv] (+)= a[r, :K] @ (B0, B1) for the MR rows of a (stride lda); B0/B1 are [K][ldb] streams. */
-static inline __attribute__((always_inline)) void tile_dense(const float *restrict a, int64_t lda, int64_t K,
-                                                             const float *restrict b0, const float *restrict b1,
-                                                             int64_t ldb, int nv, int init, float acc[MR][2 * VL]) {
+/* acc[r][0:16 nv] (+)= a[r, :K] @ (B0, B1) for the mr (<= MR) rows of a (stride lda); B0/B1 are [K][ldb]
+ * streams. Inlined with constant mr and nv, so the accumulators stay in registers. */
+static inline __attribute__((always_inline)) void tile_dense_n(const float *restrict a, int64_t lda, int64_t K,
+                                                               const float *restrict b0, const float *restrict b1,
+                                                               int64_t ldb, int nv, int init, float acc[MR][2 * VL],
+                                                               int mr) {
     v16 c0[MR], c1[MR];
-    for (int r = 0; r < MR; r++) {
+    for (int r = 0; r < mr; r++) {
         c0[r] = init ? (v16){0} : load16(acc[r]);
         c1[r] = init || nv == 1 ? (v16){0} : load16(acc[r] + VL);
     }
@@ -229,19 +231,39 @@ static inline __attribute__((always_inline)) void tile_dense(const float *restri
         v16 x0 = load16(b0 + k * ldb);
         v16 x1 = nv == 2 ? load16(b1 + k * ldb) : x0;
 #pragma GCC unroll 12
-        for (int r = 0; r < MR; r++) {
+        for (int r = 0; r < mr; r++) {
             float s = a[r * lda + k];
             c0[r] += s * x0;
             if (nv == 2) c1[r] += s * x1;
         }
     }
-    for (int r = 0; r < MR; r++) {
+    for (int r = 0; r < mr; r++) {
         store16(acc[r], c0[r]);
         if (nv == 2) store16(acc[r] + VL, c1[r]);
     }
 }
 
-/* out[r, :pad16(N)] = act(a1[r, :K1] @ W[:K1] + a2[r, :K2] @ W[K1:] + b) for R rows (a multiple of MR);
+/* A row block's last, shorter tile (8 or 4 rows: blocks are multiples of 4 rows). Kept out of line so the
+ * 12-row tiles' code stays as it is: inlining every variant measured slower. */
+static __attribute__((noinline)) void tile_dense_tail(const float *restrict a, int64_t lda, int64_t K,
+                                                      const float *restrict b0, const float *restrict b1, int64_t ldb,
+                                                      int nv, int init, float acc[MR][2 * VL], int mr) {
+    if (nv == 2 && mr == 8) tile_dense_n(a, lda, K, b0, b1, ldb, 2, init, acc, 8);
+    else if (nv == 2) tile_dense_n(a, lda, K, b0, b1, ldb, 2, init, acc, 4);
+    else if (mr == 8) tile_dense_n(a, lda, K, b0, b1, ldb, 1, init, acc, 8);
+    else tile_dense_n(a, lda, K, b0, b1, ldb, 1, init, acc, 4);
+}
+
+/* tile_dense_n over mr rows: 12 inline (nv constant at the call site), fewer out of line. */
+static inline __attribute__((always_inline)) void tile_dense(const float *restrict a, int64_t lda, int64_t K,
+                                                             const float *restrict b0, const float *restrict b1,
+                                                             int64_t ldb, int nv, int init, float acc[MR][2 * VL],
+                                                             int mr) {
+    if (mr == MR) tile_dense_n(a, lda, K, b0, b1, ldb, nv, init, acc, MR);
+    else tile_dense_tail(a, lda, K, b0, b1, ldb, nv, init, acc, mr);
+}
+
+/* out[r, :pad16(N)] = act(a1[r, :K1] @ W[:K1] + a2[r, :K2] @ W[K1:] + b) for R rows (a multiple of 4);
  * W is packed [ceil(N/16)][K1 + K2][16]; act 1: ELU, 0: none. One output without a second input (the
  * reward head's last layer) is a dot product per row instead, W then being [pad16(K1)]: a 16-column tile
  * would do 16x its multiply-adds (0.8 % of a PlaNet transition). It reads a1's row padding, which the
@@ -264,14 +286,15 @@ static void dense_layer(const float *a1, int64_t ld1, int64_t K1, const float *a
         const int nv = jb + 1 < nb ? 2 : 1;
         const float *b0 = W + jb * K * VL, *b1 = b0 + K * VL, *bias = b + jb * VL;
         for (int64_t i = 0; i < R; i += MR) {
+            const int mr = R - i < MR ? (int)(R - i) : MR;
             if (nv == 2) {
-                tile_dense(a1 + i * ld1, ld1, K1, b0, b1, VL, 2, 1, acc);
-                if (K2) tile_dense(a2 + i * ld2, ld2, K2, b0 + K1 * VL, b1 + K1 * VL, VL, 2, 0, acc);
+                tile_dense(a1 + i * ld1, ld1, K1, b0, b1, VL, 2, 1, acc, mr);
+                if (K2) tile_dense(a2 + i * ld2, ld2, K2, b0 + K1 * VL, b1 + K1 * VL, VL, 2, 0, acc, mr);
             } else {
-                tile_dense(a1 + i * ld1, ld1, K1, b0, b1, VL, 1, 1, acc);
-                if (K2) tile_dense(a2 + i * ld2, ld2, K2, b0 + K1 * VL, b1 + K1 * VL, VL, 1, 0, acc);
+                tile_dense(a1 + i * ld1, ld1, K1, b0, b1, VL, 1, 1, acc, mr);
+                if (K2) tile_dense(a2 + i * ld2, ld2, K2, b0 + K1 * VL, b1 + K1 * VL, VL, 1, 0, acc, mr);
             }
-            for (int r = 0; r < MR; r++) bias_act(out + (i + r) * ldo + jb * VL, acc[r], bias, nv * VL, act);
+            for (int r = 0; r < mr; r++) bias_act(out + (i + r) * ldo + jb * VL, acc[r], bias, nv * VL, act);
         }
     }
 }
@@ -280,11 +303,11 @@ static void dense_layer(const float *a1, int64_t ld1, int64_t K1, const float *a
  * part, n's h part) += a[r, :K] @ W, W's three columns of each k being (r, u, n) and n's accumulator ``nx``
  * (2: x part, 3: h part). Two phases (x then h) rather than one, so a phase's 38 KB of weights stays in L1
  * across the row block's micro-tiles. */
-static inline __attribute__((always_inline)) void tile_gru(const float *restrict a, int64_t lda, int64_t K,
-                                                           const float *restrict wb, int nx, int init,
-                                                           float acc[][4 * VL]) {
+static inline __attribute__((always_inline)) void tile_gru_n(const float *restrict a, int64_t lda, int64_t K,
+                                                             const float *restrict wb, int nx, int init,
+                                                             float acc[][4 * VL], int mr) {
     v16 cr[MR_GRU], cu[MR_GRU], cn[MR_GRU];
-    for (int r = 0; r < MR_GRU; r++) {
+    for (int r = 0; r < mr; r++) {
         cr[r] = init ? (v16){0} : load16(acc[r]);
         cu[r] = init ? (v16){0} : load16(acc[r] + VL);
         cn[r] = (v16){0};
@@ -292,18 +315,33 @@ static inline __attribute__((always_inline)) void tile_gru(const float *restrict
     for (int64_t k = 0; k < K; k++) {
         v16 b0 = load16(wb + k * 48), b1 = load16(wb + k * 48 + 16), b2 = load16(wb + k * 48 + 32);
 #pragma GCC unroll 6
-        for (int r = 0; r < MR_GRU; r++) {
+        for (int r = 0; r < mr; r++) {
             float s = a[r * lda + k];
             cr[r] += s * b0;
             cu[r] += s * b1;
             cn[r] += s * b2;
         }
     }
-    for (int r = 0; r < MR_GRU; r++) {
+    for (int r = 0; r < mr; r++) {
         store16(acc[r], cr[r]);
         store16(acc[r] + VL, cu[r]);
         store16(acc[r] + nx * VL, cn[r]);
     }
+}
+
+/* A row block's last, shorter GRU tile (4 or 2 rows), out of line like tile_dense_tail. */
+static __attribute__((noinline)) void tile_gru_tail(const float *restrict a, int64_t lda, int64_t K,
+                                                    const float *restrict wb, int nx, int init, float acc[][4 * VL],
+                                                    int mr) {
+    if (mr == 4) tile_gru_n(a, lda, K, wb, nx, init, acc, 4);
+    else tile_gru_n(a, lda, K, wb, nx, init, acc, 2);
+}
+
+static inline __attribute__((always_inline)) void tile_gru(const float *restrict a, int64_t lda, int64_t K,
+                                                           const float *restrict wb, int nx, int init,
+                                                           float acc[][4 * VL], int mr) {
+    if (mr == MR_GRU) tile_gru_n(a, lda, K, wb, nx, init, acc, MR_GRU);
+    else tile_gru_tail(a, lda, K, wb, nx, init, acc, mr);
 }
 
 static int64_t head_pad(const rssm_weights *w) {
@@ -318,7 +356,7 @@ int64_t rssm_workspace(const rssm_weights *w, int64_t R, int64_t H) {
 }
 
 /* Imagine H prior steps from (h0, z0) under ``actions`` [rows][H][A] (contiguous), R rows (a multiple of
- * MR) at a time, and predict their rewards:
+ * 4; micro-tiles of 12 and 6 rows, a block's last ones shorter) at a time, and predict their rewards:
  * x_t = ELU([z_{t-1}, a_t] W_x + b_x); h_t = GRU(x_t, h_{t-1}); z_t = mean + (softplus(raw) + min_std) e_t
  * with (mean, raw) = ELU(h_t W_p1 + b_p1) W_p2 + b_p2 (z_t = mean when noise is NULL); r_t = head([h_t, z_t]).
  * noise [H][rows][S] (strides st_n, ld_n); writes rewards [rows][H] (row stride ld_r) and, when feat is not
@@ -353,10 +391,12 @@ void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, con
             /* h = GRU(x, h_prev) */
             for (int64_t jb = 0; jb < Dp / VL; jb++) {
                 const float *wx = w->w_gx + jb * U * 48, *wh = w->w_gh + jb * D * 48, *b = w->b_g + jb * 64;
-                for (int64_t i = 0; i < R; i += MR_GRU) tile_gru(xb + i * Up, Up, U, wx, 2, 1, gacc + i);
+                for (int64_t i = 0; i < R; i += MR_GRU)
+                    tile_gru(xb + i * Up, Up, U, wx, 2, 1, gacc + i, R - i < MR_GRU ? (int)(R - i) : MR_GRU);
                 for (int64_t i = 0; i < R; i += MR_GRU) {
-                    tile_gru(hp + i * Dp, Dp, D, wh, 3, 0, gacc + i);
-                    for (int r = 0; r < MR_GRU; r++)
+                    const int mr = R - i < MR_GRU ? (int)(R - i) : MR_GRU;
+                    tile_gru(hp + i * Dp, Dp, D, wh, 3, 0, gacc + i, mr);
+                    for (int r = 0; r < mr; r++)
                         gru_out(hn + (i + r) * Dp + jb * VL, gacc[i + r], b, hp + (i + r) * Dp + jb * VL);
                 }
             }
@@ -366,8 +406,9 @@ void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, con
                 const float *b0 = w->w_p2 + sb * U * 2 * VL, *b = w->b_p2 + sb * 2 * VL;
                 const int64_t n = S - sb * VL < VL ? S - sb * VL : VL;
                 for (int64_t i = 0; i < R; i += MR) {
-                    tile_dense(pb + i * Up, Up, U, b0, b0 + VL, 2 * VL, 2, 1, acc);
-                    for (int64_t r = 0; r < MR; r++) {
+                    const int mr = R - i < MR ? (int)(R - i) : MR;
+                    tile_dense(pb + i * Up, Up, U, b0, b0 + VL, 2 * VL, 2, 1, acc, mr);
+                    for (int64_t r = 0; r < mr; r++) {
                         float *zo = zb + (i + r) * Sp + sb * VL;
                         const float *e = noise && i + r < m ? noise + t * st_n + (r0 + i + r) * ld_n + sb * VL : NULL;
                         if (e) {
