@@ -8,7 +8,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 from conftest import one_line_error, run_script
-from torch import nn
+from torch import Tensor, nn
 
 import planner
 from world_model import ckernels, fast
@@ -164,15 +164,18 @@ def test_peak_tensor_memory_sees_a_temporary() -> None:
 needs_kernels = pytest.mark.skipif(ckernels.load() is None, reason=f"C kernels unavailable: {ckernels.why_not()}")
 
 
-@needs_kernels
-@pytest.mark.parametrize("sample", [True, False])
-@pytest.mark.parametrize(("B", "chunk"), [(17, None), (17, 7), (53, None)])
-def test_c_kernels_equal_the_eager_fast_path(sample: bool, B: int, chunk: int | None) -> None:
-    """Sizes that are not multiples of the kernel's 16-column blocks, nor B of its 12-row micro-tiles."""
-    model = small_model()
-    f, start = fast.fused_weights(model), belief(model, B)
-    actions = torch.rand(B, H, A, generator=torch.Generator().manual_seed(2)) * 2 - 1
-    noise = fast.draw_noise(B, H, model.stoch_size, sample, torch.Generator().manual_seed(3), torch.device("cpu"))
+def c_inputs(model: RSSM, B: int, horizon: int, sample: bool) -> tuple[Tensor, Tensor | None]:
+    """Seeded actions ``[B, H, A]`` in [-1, 1] and the prior noise ``[H, B, S]`` (None without sampling)."""
+    actions = torch.rand(B, horizon, model.action_dim, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    noise = fast.draw_noise(B, horizon, model.stoch_size, sample, torch.Generator().manual_seed(3), torch.device("cpu"))
+    return actions, noise
+
+
+def assert_c_equals_eager(model: RSSM, start: LatentState, horizon: int, sample: bool = True,
+                          chunk: int | None = None) -> None:
+    """Rewards and imagined states of the C path equal the eager path's to 1e-5."""
+    f = fast.fused_weights(model)
+    actions, noise = c_inputs(model, start.deter.shape[0], horizon, sample)
     r0, s0 = fast.imagine_rewards(f, start, actions, noise, chunk, keep_states=True, kernels=False)
     r1, s1 = fast.imagine_rewards(f, start, actions, noise, chunk, keep_states=True, kernels=True)
     torch.testing.assert_close(r1, r0, rtol=1e-5, atol=1e-5)
@@ -181,13 +184,21 @@ def test_c_kernels_equal_the_eager_fast_path(sample: bool, B: int, chunk: int | 
 
 
 @needs_kernels
+@pytest.mark.parametrize("sample", [True, False])
+@pytest.mark.parametrize(("B", "chunk"), [(17, None), (17, 7), (53, None)])
+def test_c_kernels_equal_the_eager_fast_path(sample: bool, B: int, chunk: int | None) -> None:
+    """Sizes that are not multiples of the kernel's 16-column blocks, nor B of its 12-row micro-tiles."""
+    model = small_model()
+    assert_c_equals_eager(model, belief(model, B), H, sample, chunk)
+
+
+@needs_kernels
 @pytest.mark.parametrize("threads", [2, 3])
 def test_c_kernels_split_rows_over_torch_threads(threads: int) -> None:
     """With several torch threads the row blocks run as ranges on a pool: the same numbers as one call."""
     model, B = small_model(), 233  # 2 threads: 2 blocks of 120 rows; 3: 3 of 84 (the last one short)
     f, start = fast.fused_weights(model), belief(model, B)
-    actions = torch.rand(B, H, A, generator=torch.Generator().manual_seed(2)) * 2 - 1
-    noise = fast.draw_noise(B, H, model.stoch_size, True, torch.Generator().manual_seed(3), torch.device("cpu"))
+    actions, noise = c_inputs(model, B, H, True)
     r1, s1 = fast.imagine_rewards(f, start, actions, noise, keep_states=True, kernels=True)
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
@@ -204,29 +215,14 @@ def test_c_kernels_equal_the_eager_fast_path_at_other_gru_sizes(deter: int) -> N
     """GRU widths under one 16-unit block, with a last block 11 or 8 wide, and a multiple of 16."""
     torch.manual_seed(0)
     model = RSSM("proprio", (3,), A, deter=deter, stoch=6, hidden=20, layers=2, embed=8).eval()
-    B = 29
-    f, start = fast.fused_weights(model), belief(model, B)
-    actions = torch.rand(B, H, A, generator=torch.Generator().manual_seed(2)) * 2 - 1
-    noise = fast.draw_noise(B, H, model.stoch_size, True, torch.Generator().manual_seed(3), torch.device("cpu"))
-    r0, s0 = fast.imagine_rewards(f, start, actions, noise, keep_states=True, kernels=False)
-    r1, s1 = fast.imagine_rewards(f, start, actions, noise, keep_states=True, kernels=True)
-    torch.testing.assert_close(r1, r0, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(s1.deter, s0.deter, rtol=1e-5, atol=1e-5)
+    assert_c_equals_eager(model, belief(model, 29), H)
 
 
 @needs_kernels
 def test_c_kernels_equal_the_eager_fast_path_at_planet_size() -> None:
     """GRU 200, stochastic 30, hidden 200: 12.5 column blocks per layer, a 60-wide prior output, 6 actions."""
     model = pb.planet_model(action_dim=6)
-    B, H_ = 61, 4
-    f, start = fast.fused_weights(model), pb.random_belief(model, B)
-    actions = torch.rand(B, H_, 6, generator=torch.Generator().manual_seed(2)) * 2 - 1
-    noise = fast.draw_noise(B, H_, model.stoch_size, True, torch.Generator().manual_seed(3), torch.device("cpu"))
-    r0, s0 = fast.imagine_rewards(f, start, actions, noise, keep_states=True, kernels=False)
-    r1, s1 = fast.imagine_rewards(f, start, actions, noise, keep_states=True, kernels=True)
-    torch.testing.assert_close(r1, r0, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(s1.deter, s0.deter, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(s1.stoch, s0.stoch, rtol=1e-5, atol=1e-5)
+    assert_c_equals_eager(model, pb.random_belief(model, 61), 4)
 
 
 @needs_kernels

@@ -198,7 +198,6 @@ class _Buffers:
     def __init__(self, f: FusedRSSM, C: int, H: int, device: torch.device) -> None:
         D, S, _, U = f.sizes
         widths = [w.shape[1] for w, _ in f.reward[:-1]]
-
         self.reward_steps = max(1, min(H, REWARD_ROWS // C))
         R = self.reward_steps
         # name -> shape as a function of the chunk's rows c
