@@ -216,6 +216,9 @@ typedef struct {
 
 static inline int64_t pad16(int64_t n) { return (n + VL - 1) / VL * VL; }
 
+/* Rows of the micro-tile that starts ``left`` rows before the block's end: ``full``, or the shorter rest. */
+static inline int tile_rows(int64_t left, int full) { return left < full ? (int)left : full; }
+
 /* acc[r][0:16 nv] (+)= a[r, :K] @ (B0, B1) for the mr (<= MR) rows of a (stride lda); B0/B1 are [K][ldb]
  * streams. Inlined with constant mr and nv, so the accumulators stay in registers. */
 static inline __attribute__((always_inline)) void tile_dense_n(const float *restrict a, int64_t lda, int64_t K,
@@ -286,7 +289,7 @@ static void dense_layer(const float *a1, int64_t ld1, int64_t K1, const float *a
         const int nv = jb + 1 < nb ? 2 : 1;
         const float *b0 = W + jb * K * VL, *b1 = b0 + K * VL, *bias = b + jb * VL;
         for (int64_t i = 0; i < R; i += MR) {
-            const int mr = R - i < MR ? (int)(R - i) : MR;
+            const int mr = tile_rows(R - i, MR);
             if (nv == 2) {
                 tile_dense(a1 + i * ld1, ld1, K1, b0, b1, VL, 2, 1, acc, mr);
                 if (K2) tile_dense(a2 + i * ld2, ld2, K2, b0 + K1 * VL, b1 + K1 * VL, VL, 2, 0, acc, mr);
@@ -372,7 +375,8 @@ void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, con
     float(*gacc)[4 * VL] = (float(*)[4 * VL])(zb + R * Sp);
     float *ab = zb + R * Sp + R * 4 * VL, *yb[2] = {ab + R * H * A, ab + R * H * A + R * Wp};
     float acc[MR][2 * VL] __attribute__((aligned(64)));
-    memset(work, 0, sizeof(float) * rssm_workspace(w, R, H)); /* every buffer is written before it is read */
+    /* zeros: the micro-kernels also read the buffers' padding lanes (against zero weights), which must be finite */
+    memset(work, 0, sizeof(float) * rssm_workspace(w, R, H));
     for (int64_t r0 = 0; r0 < rows; r0 += R) {
         const int64_t m = rows - r0 < R ? rows - r0 : R; /* valid rows; the rest compute on zeros */
         if (m < R) { /* the last block's padding rows start from zeros (finite, no denormal garbage) */
@@ -392,9 +396,9 @@ void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, con
             for (int64_t jb = 0; jb < Dp / VL; jb++) {
                 const float *wx = w->w_gx + jb * U * 48, *wh = w->w_gh + jb * D * 48, *b = w->b_g + jb * 64;
                 for (int64_t i = 0; i < R; i += MR_GRU)
-                    tile_gru(xb + i * Up, Up, U, wx, 2, 1, gacc + i, R - i < MR_GRU ? (int)(R - i) : MR_GRU);
+                    tile_gru(xb + i * Up, Up, U, wx, 2, 1, gacc + i, tile_rows(R - i, MR_GRU));
                 for (int64_t i = 0; i < R; i += MR_GRU) {
-                    const int mr = R - i < MR_GRU ? (int)(R - i) : MR_GRU;
+                    const int mr = tile_rows(R - i, MR_GRU);
                     tile_gru(hp + i * Dp, Dp, D, wh, 3, 0, gacc + i, mr);
                     for (int r = 0; r < mr; r++)
                         gru_out(hn + (i + r) * Dp + jb * VL, gacc[i + r], b, hp + (i + r) * Dp + jb * VL);
@@ -406,7 +410,7 @@ void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, con
                 const float *b0 = w->w_p2 + sb * U * 2 * VL, *b = w->b_p2 + sb * 2 * VL;
                 const int64_t n = S - sb * VL < VL ? S - sb * VL : VL;
                 for (int64_t i = 0; i < R; i += MR) {
-                    const int mr = R - i < MR ? (int)(R - i) : MR;
+                    const int mr = tile_rows(R - i, MR);
                     tile_dense(pb + i * Up, Up, U, b0, b0 + VL, 2 * VL, 2, 1, acc, mr);
                     for (int64_t r = 0; r < mr; r++) {
                         float *zo = zb + (i + r) * Sp + sb * VL;
