@@ -243,6 +243,34 @@ def test_c_kernels_keep_nan_and_match_torch_activations() -> None:
     assert torch.isnan(rewards).all(), rewards
 
 
+NAN_PLACES = {
+    "GRU input layer (ELU)": lambda m, noise, start: m.pre_gru[0].weight.data.__setitem__((0, 0), float("nan")),
+    "GRU recurrent weight": lambda m, noise, start: m.gru.weight_hh.data.__setitem__((3, 0), float("nan")),
+    "prior std (softplus)": lambda m, noise, start: m.prior_net[-1].weight.data.__setitem__((m.stoch_size, 0),
+                                                                                           float("nan")),
+    "reward head (ELU)": lambda m, noise, start: m.reward_head[0].weight.data.__setitem__((0, 0), float("nan")),
+    "one row's belief": lambda m, noise, start: start.deter.__setitem__((2, 0), float("nan")),
+    "one row's noise": lambda m, noise, start: noise.__setitem__((1, 4, 0), float("nan")),
+}
+
+
+@needs_kernels
+@pytest.mark.parametrize("place", list(NAN_PLACES))
+def test_c_kernels_give_nan_wherever_eager_torch_does(place: str) -> None:
+    """A NaN in any layer's weights, a start state or the noise reaches the same rewards on both paths
+    (the clamps in the C activations must not turn it into finite numbers)."""
+    model, B = small_model(), 9
+    start = belief(model, B)
+    actions, noise = c_inputs(model, B, H, True)
+    NAN_PLACES[place](model, noise, start)
+    f = fast.fused_weights(model)
+    r0, _ = fast.imagine_rewards(f, start, actions, noise, kernels=False)
+    r1, _ = fast.imagine_rewards(f, start, actions, noise, kernels=True)
+    assert torch.isnan(r0).any(), "the NaN should reach some reward"
+    assert torch.equal(torch.isnan(r1), torch.isnan(r0)), (torch.isnan(r1), torch.isnan(r0))
+    torch.testing.assert_close(r1[~torch.isnan(r0)], r0[~torch.isnan(r0)], rtol=1e-5, atol=1e-5)
+
+
 @needs_kernels
 @pytest.mark.skipif(platform.machine() != "x86_64", reason="-mno-avx512f is an x86 flag")
 def test_c_kernels_portable_build_without_avx512(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
@@ -254,6 +282,8 @@ def test_c_kernels_portable_build_without_avx512(monkeypatch: pytest.MonkeyPatch
     for sample in (True, False):
         test_c_kernels_equal_the_eager_fast_path(sample, 53, None)
     test_c_kernels_keep_nan_and_match_torch_activations()
+    for place in NAN_PLACES:
+        test_c_kernels_give_nan_wherever_eager_torch_does(place)
 
 
 def test_a_reward_head_too_deep_for_the_c_path_runs_eager() -> None:

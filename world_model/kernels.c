@@ -5,9 +5,9 @@
  * exp and log are Cephes-style polynomials: the scalar versions here are written so the compiler
  * vectorizes them (libm's expf/logf are scalar calls unless -ffast-math); with AVX-512 the epilogues use
  * intrinsic versions. GCC only if-converts the clamps and selects under -ffinite-math-only
- * -fno-signed-zeros (no reassociation: the polynomials are evaluated as written), so NaN is handled by
- * integer tests the compiler cannot fold: a NaN (or an inf - inf) among the inputs gives NaN outputs,
- * which the MPC's non-finite check relies on. Accuracy: exp within ~2 ulp, so activations agree with
+ * -fno-signed-zeros (no reassociation: the polynomials are evaluated as written), so the scalar code handles
+ * NaN by integer tests the compiler cannot fold (the AVX-512 code by clamps in inline asm): a NaN among the
+ * inputs gives NaN outputs, which the MPC's non-finite check relies on. Accuracy: exp within ~2 ulp, so activations agree with
  * torch's to ~1e-6.
  *
  * All matrices are row-major float32 with a row stride (ld, in elements) of their own.
@@ -117,20 +117,29 @@ static inline void store16(float *p, v16 v) { memcpy(p, &v, sizeof v); }
 
 /* The epilogues' activations on 16 lanes. With AVX-512, exp is roundscale + a polynomial + scalef
  * (no integer tricks, no clamps but the argument's), and 1/d is rcp14 + one Newton step (~1 ulp) instead
- * of a division: a PlaNet evaluation ~5 % faster. Under -ffinite-math-only GCC may swap max/min
- * operands, so NaN is restored by an integer test (keep_nan16), as in the scalar code. Without AVX-512,
- * the scalar code above, vectorized by GCC. */
+ * of a division: a PlaNet evaluation ~5 % faster. NaN passes through every op but the clamps, and those
+ * are vmaxps/vminps in inline asm with the argument as the source returned on NaN: under
+ * -ffinite-math-only GCC would treat the intrinsics as commutative and may swap their operands, and the
+ * integer NaN tests this replaced cost ~1 % of an evaluation. Without AVX-512, the scalar code above
+ * (with keep_nan), vectorized by GCC. */
 #if defined(__AVX512F__)
 #include <immintrin.h>
 
-/* y, or probe where probe is NaN (an integer compare the compiler cannot fold away). */
-static inline __m512 keep_nan16(__m512 probe, __m512 y) {
-    __m512i bits = _mm512_and_si512(_mm512_castps_si512(probe), _mm512_set1_epi32(0x7fffffff));
-    return _mm512_mask_mov_ps(y, _mm512_cmpgt_epi32_mask(bits, _mm512_set1_epi32(0x7f800000)), probe);
+/* max(c, x) and min(c, x), x where x is NaN. */
+static inline __m512 max_keep(__m512 c, __m512 x) {
+    __m512 y;
+    __asm__("vmaxps %1, %2, %0" : "=v"(y) : "v"(x), "v"(c));
+    return y;
+}
+
+static inline __m512 min_keep(__m512 c, __m512 x) {
+    __m512 y;
+    __asm__("vminps %1, %2, %0" : "=v"(y) : "v"(x), "v"(c));
+    return y;
 }
 
 static inline __m512 exp16(__m512 x) {
-    x = _mm512_min_ps(_mm512_set1_ps(88.0f), _mm512_max_ps(_mm512_set1_ps(-104.0f), x));
+    x = min_keep(_mm512_set1_ps(88.0f), max_keep(_mm512_set1_ps(-104.0f), x));
     __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f)),
                                     _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
     __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), x);
@@ -154,17 +163,40 @@ static inline __m512 sigmoid16(__m512 x) {
     return _mm512_fmadd_ps(_mm512_fnmadd_ps(d, y, _mm512_set1_ps(1.0f)), y, y);
 }
 
-/* o[:n] = ELU(a[:n] + b[:n]) (act) or a + b, n a multiple of 16. */
-static inline void bias_act(float *restrict o, const float *restrict a, const float *restrict b, int n, int act) {
-    for (int j = 0; j < n; j += VL) {
-        __m512 x = _mm512_add_ps(_mm512_loadu_ps(a + j), _mm512_loadu_ps(b + j));
-        if (act) { /* max(e^min(x, 0) - 1, x) */
-            __m512 e = exp16(_mm512_min_ps(_mm512_setzero_ps(), x));
-            x = keep_nan16(x, _mm512_max_ps(_mm512_sub_ps(e, _mm512_set1_ps(1.0f)), x));
-        }
-        _mm512_storeu_ps(o + j, x);
-    }
+/* ELU(x) = max(e^min(x, 0) - 1, x) */
+static inline __m512 elu16(__m512 x) {
+    return max_keep(_mm512_sub_ps(exp16(_mm512_min_ps(_mm512_setzero_ps(), x)), _mm512_set1_ps(1.0f)), x);
 }
+
+/* ln y for y in [1, 2] (all softplus needs): log_'s polynomial on y or y / 2, whichever is in
+ * [sqrt(1/2), sqrt(2)). */
+static inline __m512 log12_16(__m512 y) {
+    __mmask16 big = _mm512_cmp_ps_mask(y, _mm512_set1_ps(1.41421356237309505f), _CMP_GT_OQ);
+    __m512 m = _mm512_sub_ps(_mm512_mask_mul_ps(y, big, y, _mm512_set1_ps(0.5f)), _mm512_set1_ps(1.0f));
+    __m512 e = _mm512_maskz_mov_ps(big, _mm512_set1_ps(1.0f));
+    __m512 z = _mm512_mul_ps(m, m);
+    __m512 p = _mm512_set1_ps(7.0376836292e-2f);
+    p = _mm512_fmadd_ps(p, m, _mm512_set1_ps(-1.1514610310e-1f));
+    p = _mm512_fmadd_ps(p, m, _mm512_set1_ps(1.1676998740e-1f));
+    p = _mm512_fmadd_ps(p, m, _mm512_set1_ps(-1.2420140846e-1f));
+    p = _mm512_fmadd_ps(p, m, _mm512_set1_ps(1.4249322787e-1f));
+    p = _mm512_fmadd_ps(p, m, _mm512_set1_ps(-1.6668057665e-1f));
+    p = _mm512_fmadd_ps(p, m, _mm512_set1_ps(2.0000714765e-1f));
+    p = _mm512_fmadd_ps(p, m, _mm512_set1_ps(-2.4999993993e-1f));
+    p = _mm512_fmadd_ps(p, m, _mm512_set1_ps(3.3333331174e-1f));
+    p = _mm512_mul_ps(_mm512_mul_ps(p, m), z);
+    p = _mm512_fmadd_ps(e, _mm512_set1_ps(-2.12194440e-4f), p);
+    p = _mm512_fmadd_ps(z, _mm512_set1_ps(-0.5f), p);
+    return _mm512_fmadd_ps(e, _mm512_set1_ps(0.693359375f), _mm512_add_ps(m, p));
+}
+
+/* softplus(x) = max(x, 0) + ln(1 + e^-|x|) */
+static inline __m512 softplus16(__m512 x) {
+    __m512 e = exp16(_mm512_sub_ps(_mm512_setzero_ps(), _mm512_abs_ps(x)));
+    return _mm512_add_ps(max_keep(_mm512_setzero_ps(), x), log12_16(_mm512_add_ps(_mm512_set1_ps(1.0f), e)));
+}
+
+static inline v16 act16(v16 x, int act) { return act ? (v16)elu16((__m512)x) : x; }
 
 /* One 16-unit block of GRU outputs from its four pre-activation vectors g (r, u, n's x part, n's h part). */
 static inline void gru_out(float *restrict ho, const float *restrict g, const float *restrict b,
@@ -176,16 +208,28 @@ static inline void gru_out(float *restrict ho, const float *restrict g, const fl
     __m512 r = sigmoid16(pr), u = sigmoid16(pu), h = _mm512_loadu_ps(hp);
     __m512 n2 = _mm512_mul_ps(_mm512_set1_ps(2.0f), _mm512_fmadd_ps(r, hh, xn));
     __m512 n = _mm512_fmsub_ps(_mm512_set1_ps(2.0f), sigmoid16(n2), _mm512_set1_ps(1.0f)); /* tanh */
-    __m512 probe = _mm512_add_ps(_mm512_add_ps(pr, pu), _mm512_add_ps(_mm512_add_ps(xn, hh), h));
-    _mm512_storeu_ps(ho, keep_nan16(probe, _mm512_fmadd_ps(u, _mm512_sub_ps(h, n), n)));
+    _mm512_storeu_ps(ho, _mm512_fmadd_ps(u, _mm512_sub_ps(h, n), n));
+}
+
+/* z[:n] = mean + (softplus(raw) + min_std) e[:n] (or mean when e is NULL) from acc = (mean, raw) - bias. */
+static inline void prior_sample(float *restrict z, const float *restrict acc, const float *restrict b,
+                                const float *restrict e, int64_t n, float min_std) {
+    __mmask16 lanes = (__mmask16)((1u << n) - 1u);
+    __m512 mean = _mm512_add_ps(_mm512_loadu_ps(acc), _mm512_loadu_ps(b));
+    if (e) {
+        __m512 raw = _mm512_add_ps(_mm512_loadu_ps(acc + VL), _mm512_loadu_ps(b + VL));
+        __m512 std = _mm512_add_ps(softplus16(raw), _mm512_set1_ps(min_std));
+        mean = _mm512_fmadd_ps(std, _mm512_maskz_loadu_ps(lanes, e), mean);
+    }
+    _mm512_mask_storeu_ps(z, lanes, mean);
 }
 #else
-static inline void bias_act(float *restrict o, const float *restrict a, const float *restrict b, int n, int act) {
-    if (act) {
-        for (int j = 0; j < n; j++) o[j] = elu_(a[j] + b[j]);
-    } else {
-        for (int j = 0; j < n; j++) o[j] = a[j] + b[j];
-    }
+static inline v16 act16(v16 x, int act) {
+    if (!act) return x;
+    float t[VL];
+    store16(t, x);
+    for (int j = 0; j < VL; j++) t[j] = elu_(t[j]);
+    return load16(t);
 }
 
 static inline void gru_out(float *restrict ho, const float *restrict g, const float *restrict b,
@@ -196,6 +240,18 @@ static inline void gru_out(float *restrict ho, const float *restrict g, const fl
         float r = sigmoid_(pr), u = sigmoid_(pu);
         float n = tanh_(xn + r * hh);
         ho[j] = keep_nan(pr + pu + hh + xn + hp[j], n + u * (hp[j] - n));
+    }
+}
+
+static inline void prior_sample(float *restrict z, const float *restrict acc, const float *restrict b,
+                                const float *restrict e, int64_t n, float min_std) {
+    if (e) {
+        for (int64_t j = 0; j < n; j++) {
+            float mean = acc[j] + b[j], raw = acc[VL + j] + b[VL + j];
+            z[j] = keep_nan(mean + raw + e[j], mean + (softplus_(raw) + min_std) * e[j]);
+        }
+    } else {
+        for (int64_t j = 0; j < n; j++) z[j] = acc[j] + b[j];
     }
 }
 #endif
@@ -219,51 +275,78 @@ static inline int64_t pad16(int64_t n) { return (n + VL - 1) / VL * VL; }
 /* Rows of the micro-tile that starts ``left`` rows before the block's end: ``full``, or the shorter rest. */
 static inline int tile_rows(int64_t left, int full) { return left < full ? (int)left : full; }
 
-/* acc[r][0:16 nv] (+)= a[r, :K] @ (B0, B1) for the mr (<= MR) rows of a (stride lda); B0/B1 are [K][ldb]
- * streams. Inlined with constant mr and nv, so the accumulators stay in registers. */
-static inline __attribute__((always_inline)) void tile_dense_n(const float *restrict a, int64_t lda, int64_t K,
+/* What a dense micro-tile does with its accumulators: out = them (the prior's output layer, whose epilogue
+ * needs both halves), them + bias, or ELU(them + bias). */
+enum { EPI_STORE, EPI_BIAS, EPI_ELU };
+
+/* out[r, :16 nv] = epi(a1[r, :K1] @ B[:K1] + a2[r, :K2] @ B[K1:]) for the mr (<= MR) rows of a1, a2
+ * (strides ld1, ld2), B being the streams B0, B1 of [K1 + K2][ldb]. Inlined with constant mr, nv and epi,
+ * so the accumulators stay in registers through both inputs and the epilogue. */
+static inline __attribute__((always_inline)) void tile_dense_n(const float *restrict a1, int64_t ld1, int64_t K1,
+                                                               const float *restrict a2, int64_t ld2, int64_t K2,
                                                                const float *restrict b0, const float *restrict b1,
-                                                               int64_t ldb, int nv, int init, float acc[MR][2 * VL],
-                                                               int mr) {
+                                                               int64_t ldb, int nv, int epi, const float *bias,
+                                                               float *restrict out, int64_t ldo, int mr) {
     v16 c0[MR], c1[MR];
-    for (int r = 0; r < mr; r++) {
-        c0[r] = init ? (v16){0} : load16(acc[r]);
-        c1[r] = init || nv == 1 ? (v16){0} : load16(acc[r] + VL);
-    }
-    for (int64_t k = 0; k < K; k++) {
+    for (int r = 0; r < mr; r++) c0[r] = c1[r] = (v16){0};
+    for (int64_t k = 0; k < K1; k++) {
         v16 x0 = load16(b0 + k * ldb);
         v16 x1 = nv == 2 ? load16(b1 + k * ldb) : x0;
 #pragma GCC unroll 12
         for (int r = 0; r < mr; r++) {
-            float s = a[r * lda + k];
+            float s = a1[r * ld1 + k];
+            c0[r] += s * x0;
+            if (nv == 2) c1[r] += s * x1;
+        }
+    }
+    b0 += K1 * ldb, b1 += K1 * ldb;
+    for (int64_t k = 0; k < K2; k++) {
+        v16 x0 = load16(b0 + k * ldb);
+        v16 x1 = nv == 2 ? load16(b1 + k * ldb) : x0;
+#pragma GCC unroll 12
+        for (int r = 0; r < mr; r++) {
+            float s = a2[r * ld2 + k];
             c0[r] += s * x0;
             if (nv == 2) c1[r] += s * x1;
         }
     }
     for (int r = 0; r < mr; r++) {
-        store16(acc[r], c0[r]);
-        if (nv == 2) store16(acc[r] + VL, c1[r]);
+        if (epi == EPI_STORE) {
+            store16(out + r * ldo, c0[r]);
+            if (nv == 2) store16(out + r * ldo + VL, c1[r]);
+        } else {
+            store16(out + r * ldo, act16(c0[r] + load16(bias), epi == EPI_ELU));
+            if (nv == 2) store16(out + r * ldo + VL, act16(c1[r] + load16(bias + VL), epi == EPI_ELU));
+        }
     }
 }
 
 /* A row block's last, shorter tile (8 or 4 rows: blocks are multiples of 4 rows). Kept out of line so the
  * 12-row tiles' code stays as it is: inlining every variant measured slower. */
-static __attribute__((noinline)) void tile_dense_tail(const float *restrict a, int64_t lda, int64_t K,
+#define TAIL_CASE(NV, EPI)                                                                        \
+    if (nv == NV && epi == EPI) {                                                                 \
+        if (mr == 8) tile_dense_n(a1, ld1, K1, a2, ld2, K2, b0, b1, ldb, NV, EPI, bias, out, ldo, 8); \
+        else tile_dense_n(a1, ld1, K1, a2, ld2, K2, b0, b1, ldb, NV, EPI, bias, out, ldo, 4);         \
+        return;                                                                                   \
+    }
+static __attribute__((noinline)) void tile_dense_tail(const float *restrict a1, int64_t ld1, int64_t K1,
+                                                      const float *restrict a2, int64_t ld2, int64_t K2,
                                                       const float *restrict b0, const float *restrict b1, int64_t ldb,
-                                                      int nv, int init, float acc[MR][2 * VL], int mr) {
-    if (nv == 2 && mr == 8) tile_dense_n(a, lda, K, b0, b1, ldb, 2, init, acc, 8);
-    else if (nv == 2) tile_dense_n(a, lda, K, b0, b1, ldb, 2, init, acc, 4);
-    else if (mr == 8) tile_dense_n(a, lda, K, b0, b1, ldb, 1, init, acc, 8);
-    else tile_dense_n(a, lda, K, b0, b1, ldb, 1, init, acc, 4);
+                                                      int nv, int epi, const float *bias, float *restrict out,
+                                                      int64_t ldo, int mr) {
+    TAIL_CASE(2, EPI_ELU) TAIL_CASE(2, EPI_BIAS) TAIL_CASE(2, EPI_STORE)
+    TAIL_CASE(1, EPI_ELU) TAIL_CASE(1, EPI_BIAS) TAIL_CASE(1, EPI_STORE)
 }
+#undef TAIL_CASE
 
-/* tile_dense_n over mr rows: 12 inline (nv constant at the call site), fewer out of line. */
-static inline __attribute__((always_inline)) void tile_dense(const float *restrict a, int64_t lda, int64_t K,
+/* tile_dense_n over mr rows: 12 inline (nv and epi constant at the call site), fewer out of line. */
+static inline __attribute__((always_inline)) void tile_dense(const float *restrict a1, int64_t ld1, int64_t K1,
+                                                             const float *restrict a2, int64_t ld2, int64_t K2,
                                                              const float *restrict b0, const float *restrict b1,
-                                                             int64_t ldb, int nv, int init, float acc[MR][2 * VL],
-                                                             int mr) {
-    if (mr == MR) tile_dense_n(a, lda, K, b0, b1, ldb, nv, init, acc, MR);
-    else tile_dense_tail(a, lda, K, b0, b1, ldb, nv, init, acc, mr);
+                                                             int64_t ldb, int nv, int epi, const float *bias,
+                                                             float *restrict out, int64_t ldo, int mr) {
+    if (mr == MR) tile_dense_n(a1, ld1, K1, a2, ld2, K2, b0, b1, ldb, nv, epi, bias, out, ldo, MR);
+    else tile_dense_tail(a1, ld1, K1, a2, ld2, K2, b0, b1, ldb, nv, epi, bias, out, ldo, mr);
 }
 
 /* out[r, :pad16(N)] = act(a1[r, :K1] @ W[:K1] + a2[r, :K2] @ W[K1:] + b) for R rows (a multiple of 4);
@@ -283,21 +366,18 @@ static void dense_layer(const float *a1, int64_t ld1, int64_t K1, const float *a
         }
         return;
     }
-    float acc[MR][2 * VL] __attribute__((aligned(64)));
     const int64_t nb = (N + VL - 1) / VL, K = K1 + K2;
     for (int64_t jb = 0; jb < nb; jb += 2) {
         const int nv = jb + 1 < nb ? 2 : 1;
         const float *b0 = W + jb * K * VL, *b1 = b0 + K * VL, *bias = b + jb * VL;
         for (int64_t i = 0; i < R; i += MR) {
             const int mr = tile_rows(R - i, MR);
-            if (nv == 2) {
-                tile_dense(a1 + i * ld1, ld1, K1, b0, b1, VL, 2, 1, acc, mr);
-                if (K2) tile_dense(a2 + i * ld2, ld2, K2, b0 + K1 * VL, b1 + K1 * VL, VL, 2, 0, acc, mr);
-            } else {
-                tile_dense(a1 + i * ld1, ld1, K1, b0, b1, VL, 1, 1, acc, mr);
-                if (K2) tile_dense(a2 + i * ld2, ld2, K2, b0 + K1 * VL, b1 + K1 * VL, VL, 1, 0, acc, mr);
-            }
-            for (int r = 0; r < mr; r++) bias_act(out + (i + r) * ldo + jb * VL, acc[r], bias, nv * VL, act);
+            const float *x1 = a1 + i * ld1, *x2 = K2 ? a2 + i * ld2 : NULL;
+            float *o = out + i * ldo + jb * VL;
+            if (nv == 2 && act) tile_dense(x1, ld1, K1, x2, ld2, K2, b0, b1, VL, 2, EPI_ELU, bias, o, ldo, mr);
+            else if (nv == 2) tile_dense(x1, ld1, K1, x2, ld2, K2, b0, b1, VL, 2, EPI_BIAS, bias, o, ldo, mr);
+            else if (act) tile_dense(x1, ld1, K1, x2, ld2, K2, b0, b1, VL, 1, EPI_ELU, bias, o, ldo, mr);
+            else tile_dense(x1, ld1, K1, x2, ld2, K2, b0, b1, VL, 1, EPI_BIAS, bias, o, ldo, mr);
         }
     }
 }
@@ -411,20 +491,11 @@ void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, con
                 const int64_t n = S - sb * VL < VL ? S - sb * VL : VL;
                 for (int64_t i = 0; i < R; i += MR) {
                     const int mr = tile_rows(R - i, MR);
-                    tile_dense(pb + i * Up, Up, U, b0, b0 + VL, 2 * VL, 2, 1, acc, mr);
+                    tile_dense(pb + i * Up, Up, U, NULL, 0, 0, b0, b0 + VL, 2 * VL, 2, EPI_STORE, NULL, acc[0],
+                               2 * VL, mr);
                     for (int64_t r = 0; r < mr; r++) {
-                        float *zo = zb + (i + r) * Sp + sb * VL;
                         const float *e = noise && i + r < m ? noise + t * st_n + (r0 + i + r) * ld_n + sb * VL : NULL;
-                        if (e) {
-#pragma omp simd
-                            for (int64_t j = 0; j < n; j++) {
-                                float mean = acc[r][j] + b[j], raw = acc[r][VL + j] + b[VL + j];
-                                zo[j] = keep_nan(mean + raw + e[j], mean + (softplus_(raw) + w->min_std) * e[j]);
-                            }
-                        } else {
-#pragma omp simd
-                            for (int64_t j = 0; j < n; j++) zo[j] = acc[r][j] + b[j];
-                        }
+                        prior_sample(zb + (i + r) * Sp + sb * VL, acc[r], b, e, n, w->min_std);
                     }
                 }
             }
