@@ -198,13 +198,14 @@ static inline __m512 softplus16(__m512 x) {
 
 static inline v16 act16(v16 x, int act) { return act ? (v16)elu16((__m512)x) : x; }
 
-/* One 16-unit block of GRU outputs from its four pre-activation vectors g (r, u, n's x part, n's h part). */
-static inline void gru_out(float *restrict ho, const float *restrict g, const float *restrict b,
+/* One 16-unit block of GRU outputs from its four pre-activation vectors (r, u, n's x part, n's h part) less
+ * the biases b, and the previous state hp. */
+static inline void gru_out(float *restrict ho, v16 gr, v16 gu, v16 gx, v16 gh, const float *restrict b,
                            const float *restrict hp) {
-    __m512 pr = _mm512_add_ps(_mm512_loadu_ps(g), _mm512_loadu_ps(b));
-    __m512 pu = _mm512_add_ps(_mm512_loadu_ps(g + VL), _mm512_loadu_ps(b + VL));
-    __m512 xn = _mm512_add_ps(_mm512_loadu_ps(g + 2 * VL), _mm512_loadu_ps(b + 2 * VL));
-    __m512 hh = _mm512_add_ps(_mm512_loadu_ps(g + 3 * VL), _mm512_loadu_ps(b + 3 * VL));
+    __m512 pr = _mm512_add_ps((__m512)gr, _mm512_loadu_ps(b));
+    __m512 pu = _mm512_add_ps((__m512)gu, _mm512_loadu_ps(b + VL));
+    __m512 xn = _mm512_add_ps((__m512)gx, _mm512_loadu_ps(b + 2 * VL));
+    __m512 hh = _mm512_add_ps((__m512)gh, _mm512_loadu_ps(b + 3 * VL));
     __m512 r = sigmoid16(pr), u = sigmoid16(pu), h = _mm512_loadu_ps(hp);
     __m512 n2 = _mm512_mul_ps(_mm512_set1_ps(2.0f), _mm512_fmadd_ps(r, hh, xn));
     __m512 n = _mm512_fmsub_ps(_mm512_set1_ps(2.0f), sigmoid16(n2), _mm512_set1_ps(1.0f)); /* tanh */
@@ -232,11 +233,10 @@ static inline v16 act16(v16 x, int act) {
     return load16(t);
 }
 
-static inline void gru_out(float *restrict ho, const float *restrict g, const float *restrict b,
+static inline void gru_out(float *restrict ho, v16 gr, v16 gu, v16 gx, v16 gh, const float *restrict b,
                            const float *restrict hp) {
     for (int j = 0; j < VL; j++) {
-        float pr = g[j] + b[j], pu = g[VL + j] + b[VL + j];
-        float xn = g[2 * VL + j] + b[2 * VL + j], hh = g[3 * VL + j] + b[3 * VL + j];
+        float pr = gr[j] + b[j], pu = gu[j] + b[VL + j], xn = gx[j] + b[2 * VL + j], hh = gh[j] + b[3 * VL + j];
         float r = sigmoid_(pr), u = sigmoid_(pu);
         float n = tanh_(xn + r * hh);
         ho[j] = keep_nan(pr + pu + hh + xn + hp[j], n + u * (hp[j] - n));
@@ -382,17 +382,20 @@ static void dense_layer(const float *a1, int64_t ld1, int64_t K1, const float *a
     }
 }
 
-/* One phase of the GRU's pre-activations for a 16-unit block and MR_GRU rows: acc[r] (4 vectors: r, u, n's x
- * part, n's h part) += a[r, :K] @ W, W's three columns of each k being (r, u, n) and n's accumulator ``nx``
- * (2: x part, 3: h part). Two phases (x then h) rather than one, so a phase's 38 KB of weights stays in L1
- * across the row block's micro-tiles. */
+/* One phase of the GRU's pre-activations for a 16-unit block and mr (<= MR_GRU) rows, W's three columns of
+ * each k being (r, u, n): the x phase (final 0) sets acc[r] (3 vectors: r, u, n's x part) to
+ * a[r, :K] @ W; the h phase (final 1) adds a[r, :K] @ W to r and u, takes it as n's h part and writes the
+ * GRU's output rows ho[r * ld] from the previous state hp[r * ld] and the biases b. Two phases rather than
+ * one, so a phase's 38 KB of weights stays in L1 across the row block's micro-tiles. */
 static inline __attribute__((always_inline)) void tile_gru_n(const float *restrict a, int64_t lda, int64_t K,
-                                                             const float *restrict wb, int nx, int init,
-                                                             float acc[][4 * VL], int mr) {
+                                                             const float *restrict wb, int final,
+                                                             float acc[][3 * VL], const float *restrict b,
+                                                             const float *restrict hp, float *restrict ho,
+                                                             int64_t ld, int mr) {
     v16 cr[MR_GRU], cu[MR_GRU], cn[MR_GRU];
     for (int r = 0; r < mr; r++) {
-        cr[r] = init ? (v16){0} : load16(acc[r]);
-        cu[r] = init ? (v16){0} : load16(acc[r] + VL);
+        cr[r] = final ? load16(acc[r]) : (v16){0};
+        cu[r] = final ? load16(acc[r] + VL) : (v16){0};
         cn[r] = (v16){0};
     }
     for (int64_t k = 0; k < K; k++) {
@@ -406,25 +409,33 @@ static inline __attribute__((always_inline)) void tile_gru_n(const float *restri
         }
     }
     for (int r = 0; r < mr; r++) {
-        store16(acc[r], cr[r]);
-        store16(acc[r] + VL, cu[r]);
-        store16(acc[r] + nx * VL, cn[r]);
+        if (final) {
+            gru_out(ho + r * ld, cr[r], cu[r], load16(acc[r] + 2 * VL), cn[r], b, hp + r * ld);
+        } else {
+            store16(acc[r], cr[r]);
+            store16(acc[r] + VL, cu[r]);
+            store16(acc[r] + 2 * VL, cn[r]);
+        }
     }
 }
 
 /* A row block's last, shorter GRU tile (4 or 2 rows), out of line like tile_dense_tail. */
 static __attribute__((noinline)) void tile_gru_tail(const float *restrict a, int64_t lda, int64_t K,
-                                                    const float *restrict wb, int nx, int init, float acc[][4 * VL],
-                                                    int mr) {
-    if (mr == 4) tile_gru_n(a, lda, K, wb, nx, init, acc, 4);
-    else tile_gru_n(a, lda, K, wb, nx, init, acc, 2);
+                                                    const float *restrict wb, int final, float acc[][3 * VL],
+                                                    const float *restrict b, const float *restrict hp,
+                                                    float *restrict ho, int64_t ld, int mr) {
+    if (final && mr == 4) tile_gru_n(a, lda, K, wb, 1, acc, b, hp, ho, ld, 4);
+    else if (final) tile_gru_n(a, lda, K, wb, 1, acc, b, hp, ho, ld, 2);
+    else if (mr == 4) tile_gru_n(a, lda, K, wb, 0, acc, b, hp, ho, ld, 4);
+    else tile_gru_n(a, lda, K, wb, 0, acc, b, hp, ho, ld, 2);
 }
 
 static inline __attribute__((always_inline)) void tile_gru(const float *restrict a, int64_t lda, int64_t K,
-                                                           const float *restrict wb, int nx, int init,
-                                                           float acc[][4 * VL], int mr) {
-    if (mr == MR_GRU) tile_gru_n(a, lda, K, wb, nx, init, acc, MR_GRU);
-    else tile_gru_tail(a, lda, K, wb, nx, init, acc, mr);
+                                                           const float *restrict wb, int final, float acc[][3 * VL],
+                                                           const float *restrict b, const float *restrict hp,
+                                                           float *restrict ho, int64_t ld, int mr) {
+    if (mr == MR_GRU) tile_gru_n(a, lda, K, wb, final, acc, b, hp, ho, ld, MR_GRU);
+    else tile_gru_tail(a, lda, K, wb, final, acc, b, hp, ho, ld, mr);
 }
 
 static int64_t head_pad(const rssm_weights *w) {
@@ -435,7 +446,7 @@ static int64_t head_pad(const rssm_weights *w) {
 
 /* Floats of scratch rssm_imagine needs for row blocks of R rows and horizon H. */
 int64_t rssm_workspace(const rssm_weights *w, int64_t R, int64_t H) {
-    return R * (2 * pad16(w->D) + 2 * pad16(w->U) + pad16(w->S) + 4 * VL + H * w->A + 2 * head_pad(w));
+    return R * (2 * pad16(w->D) + 2 * pad16(w->U) + pad16(w->S) + 3 * VL + H * w->A + 2 * head_pad(w));
 }
 
 /* Imagine H prior steps from (h0, z0) under ``actions`` [rows][H][A] (contiguous), R rows (a multiple of
@@ -452,8 +463,8 @@ void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, con
     const int64_t Dp = pad16(D), Up = pad16(U), Sp = pad16(S), Wp = head_pad(w);
     float *hb[2] = {work, work + R * Dp};
     float *xb = work + 2 * R * Dp, *pb = xb + R * Up, *zb = pb + R * Up;
-    float(*gacc)[4 * VL] = (float(*)[4 * VL])(zb + R * Sp);
-    float *ab = zb + R * Sp + R * 4 * VL, *yb[2] = {ab + R * H * A, ab + R * H * A + R * Wp};
+    float(*gacc)[3 * VL] = (float(*)[3 * VL])(zb + R * Sp);
+    float *ab = zb + R * Sp + R * 3 * VL, *yb[2] = {ab + R * H * A, ab + R * H * A + R * Wp};
     float acc[MR][2 * VL] __attribute__((aligned(64)));
     /* zeros: the micro-kernels also read the buffers' padding lanes (against zero weights), which must be finite */
     memset(work, 0, sizeof(float) * rssm_workspace(w, R, H));
@@ -476,13 +487,10 @@ void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, con
             for (int64_t jb = 0; jb < Dp / VL; jb++) {
                 const float *wx = w->w_gx + jb * U * 48, *wh = w->w_gh + jb * D * 48, *b = w->b_g + jb * 64;
                 for (int64_t i = 0; i < R; i += MR_GRU)
-                    tile_gru(xb + i * Up, Up, U, wx, 2, 1, gacc + i, tile_rows(R - i, MR_GRU));
-                for (int64_t i = 0; i < R; i += MR_GRU) {
-                    const int mr = tile_rows(R - i, MR_GRU);
-                    tile_gru(hp + i * Dp, Dp, D, wh, 3, 0, gacc + i, mr);
-                    for (int r = 0; r < mr; r++)
-                        gru_out(hn + (i + r) * Dp + jb * VL, gacc[i + r], b, hp + (i + r) * Dp + jb * VL);
-                }
+                    tile_gru(xb + i * Up, Up, U, wx, 0, gacc + i, b, NULL, NULL, 0, tile_rows(R - i, MR_GRU));
+                for (int64_t i = 0; i < R; i += MR_GRU)
+                    tile_gru(hp + i * Dp, Dp, D, wh, 1, gacc + i, b, hp + i * Dp + jb * VL, hn + i * Dp + jb * VL, Dp,
+                             tile_rows(R - i, MR_GRU));
             }
             dense_layer(hn, Dp, D, NULL, 0, 0, w->w_p1, w->b_p1, U, R, 1, pb, Up);
             /* z = mean + (softplus(raw) + min_std) e */
