@@ -138,30 +138,45 @@ static inline __m512 min_keep(__m512 c, __m512 x) {
     return y;
 }
 
-static inline __m512 exp16(__m512 x) {
-    x = min_keep(_mm512_set1_ps(88.0f), max_keep(_mm512_set1_ps(-104.0f), x));
-    __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f)),
-                                    _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
-    __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), x);
-    r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.12194440e-4f), r);
-    /* e^r on |r| <= ln2/2 by a degree-6 minimax polynomial (Lawson fit of the relative error: 1.9e-9, ~1.6
-     * ulp after float32 rounding), in Horner form: two fewer ops than exp_'s Cephes form, as accurate */
+/* e^r on |r| <= ln2/2 by a degree-6 minimax polynomial (Lawson fit of the relative error: 1.9e-9, ~1.6 ulp
+ * after float32 rounding), in Horner form: two fewer ops than exp_'s Cephes form, as accurate. */
+static inline __m512 exp_reduced16(__m512 r) {
     __m512 y = _mm512_set1_ps(1.383683062158525e-3f);
     y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(8.374815806746483e-3f));
     y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(4.166822507977486e-2f));
     y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(1.6666419804096222e-1f));
     y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(4.9999991059303284e-1f));
     y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(1.0f));
-    y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(1.0f));
-    return _mm512_scalef_ps(y, n);
+    return _mm512_fmadd_ps(y, r, _mm512_set1_ps(1.0f));
 }
 
-/* 1 / (1 + e^-x); d >= 1 and finite, so rcp14 + Newton is exact to ~1 ulp. */
-static inline __m512 sigmoid16(__m512 x) {
-    __m512 d = _mm512_add_ps(_mm512_set1_ps(1.0f), exp16(_mm512_sub_ps(_mm512_setzero_ps(), x)));
+/* e^(s x), s x clamped to [-104, 88]: e^r 2^n with n = round(s x / ln 2) by the 1.5 * 2^23 trick (exact for
+ * |n| < 2^22; 2 ops where mul + roundscale is 3) and r = s x - n ln 2 in two parts; s is a constant
+ * (1, -1, -2), folded into the reduction so the callers need not negate or double the argument. */
+static inline __m512 exp16s(__m512 x, const float s) {
+    const float lo = s > 0 ? -104.0f / s : 88.0f / s, hi = s > 0 ? 88.0f / s : -104.0f / s;
+    const __m512 magic = _mm512_set1_ps(12582912.0f);
+    x = min_keep(_mm512_set1_ps(hi), max_keep(_mm512_set1_ps(lo), x));
+    __m512 n = _mm512_sub_ps(_mm512_fmadd_ps(x, _mm512_set1_ps(s * 1.44269504088896341f), magic), magic);
+    __m512 r;
+    if (s == 1.0f) r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), x);
+    else if (s == -1.0f) r = _mm512_fnmsub_ps(n, _mm512_set1_ps(0.693359375f), x);
+    else r = _mm512_fnmsub_ps(n, _mm512_set1_ps(0.693359375f), _mm512_mul_ps(x, _mm512_set1_ps(-s)));
+    r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.12194440e-4f), r);
+    return _mm512_scalef_ps(exp_reduced16(r), n);
+}
+
+static inline __m512 exp16(__m512 x) { return exp16s(x, 1.0f); }
+
+/* 1 / (1 + e^(s x)) for s = -1 (the sigmoid) or -2 (the tanh's): 1 + e >= 1 and finite, so rcp14 + one
+ * Newton step is exact to ~1 ulp. */
+static inline __m512 inv1p_exp16(__m512 x, const float s) {
+    __m512 d = _mm512_add_ps(_mm512_set1_ps(1.0f), exp16s(x, s));
     __m512 y = _mm512_rcp14_ps(d);
     return _mm512_fmadd_ps(_mm512_fnmadd_ps(d, y, _mm512_set1_ps(1.0f)), y, y);
 }
+
+static inline __m512 sigmoid16(__m512 x) { return inv1p_exp16(x, -1.0f); }
 
 /* ELU(x) = max(e^min(x, 0) - 1, x) */
 static inline __m512 elu16(__m512 x) {
@@ -207,8 +222,9 @@ static inline void gru_out(float *restrict ho, v16 gr, v16 gu, v16 gx, v16 gh, c
     __m512 xn = _mm512_add_ps((__m512)gx, _mm512_loadu_ps(b + 2 * VL));
     __m512 hh = _mm512_add_ps((__m512)gh, _mm512_loadu_ps(b + 3 * VL));
     __m512 r = sigmoid16(pr), u = sigmoid16(pu), h = _mm512_loadu_ps(hp);
-    __m512 n2 = _mm512_mul_ps(_mm512_set1_ps(2.0f), _mm512_fmadd_ps(r, hh, xn));
-    __m512 n = _mm512_fmsub_ps(_mm512_set1_ps(2.0f), sigmoid16(n2), _mm512_set1_ps(1.0f)); /* tanh */
+    /* tanh y = 2 / (1 + e^-2y) - 1 */
+    __m512 n = _mm512_fmsub_ps(_mm512_set1_ps(2.0f), inv1p_exp16(_mm512_fmadd_ps(r, hh, xn), -2.0f),
+                               _mm512_set1_ps(1.0f));
     _mm512_storeu_ps(ho, _mm512_fmadd_ps(u, _mm512_sub_ps(h, n), n));
 }
 
