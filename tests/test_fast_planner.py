@@ -51,6 +51,16 @@ def test_imagine_rewards_equals_imagine_then_reward(sample: bool, chunk: int | N
         fast.imagine_rewards(fast.fused_weights(model), start, actions[..., :1], noise)
 
 
+def test_noise_drawn_into_the_cached_buffer_is_the_same_draw() -> None:
+    model, B = small_model(), 17
+    f, cpu = fast.fused_weights(model), torch.device("cpu")
+    fresh = fast.draw_noise(B, H, model.stoch_size, True, torch.Generator().manual_seed(3), cpu)
+    buf = fast.noise_buffer(f, B, H)
+    into = fast.draw_noise(B, H, model.stoch_size, True, torch.Generator().manual_seed(3), cpu, out=buf)
+    assert into.data_ptr() == buf.data_ptr() and fast.noise_buffer(f, B, H) is buf
+    assert torch.equal(into, fresh)
+
+
 def test_latent_evaluator_fast_equals_plain_with_envs_and_particles() -> None:
     model, E, N = small_model(), 2, 6
     beliefs = belief(model, E)

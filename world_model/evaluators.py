@@ -22,7 +22,14 @@ import torch
 from torch import Tensor
 
 from planner.protocols import Rollout, batch_dims
-from world_model.fast import DEFAULT_CHUNK, UnsupportedModel, draw_noise, fused_weights, imagine_rewards
+from world_model.fast import (
+    DEFAULT_CHUNK,
+    UnsupportedModel,
+    draw_noise,
+    fused_weights,
+    imagine_rewards,
+    noise_buffer,
+)
 from world_model.rssm import RSSM, LatentState
 
 
@@ -127,7 +134,8 @@ class LatentEvaluator:
                 self.fast = False
             else:
                 B, H = actions.shape[:2]
-                noise = draw_noise(B, H, self.model.stoch_size, self.sample, self.generator, actions.device)
+                out = noise_buffer(fused, B, H) if self.sample else None
+                noise = draw_noise(B, H, self.model.stoch_size, self.sample, self.generator, actions.device, out)
                 rewards, states = imagine_rewards(fused, start, actions, noise, self.chunk, keep_states, self.kernels)
                 return states, rewards
         states = self.model.imagine(start, actions, sample=self.sample, generator=self.generator)

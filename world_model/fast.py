@@ -39,6 +39,7 @@ import ctypes
 import math
 import threading
 import weakref
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -87,7 +88,7 @@ class FusedRSSM:
     min_std: float
     """The prior's std floor."""
     scratch: dict = field(default_factory=dict, compare=False, repr=False)
-    """Cached scratch buffers by (chunk, horizon, thread), see ``buffers``."""
+    """Cached scratch tensors by (what, sizes..., thread), see ``_scratch``."""
     packed: dict = field(default_factory=dict, compare=False, repr=False)
     """The weights packed for the C path (``pack_weights``), built on first use."""
 
@@ -174,12 +175,36 @@ def clear_caches(model: RSSM) -> None:
 
 
 def draw_noise(
-    batch: int, horizon: int, stoch: int, sample: bool, generator: torch.Generator | None, device: torch.device
+    batch: int,
+    horizon: int,
+    stoch: int,
+    sample: bool,
+    generator: torch.Generator | None,
+    device: torch.device,
+    out: Tensor | None = None,
 ) -> Tensor | None:
-    """The prior noise ``[H, B, S]``, the same draw ``RSSM.imagine`` makes (None when not sampling)."""
+    """The prior noise ``[H, B, S]``, the same draw ``RSSM.imagine`` makes (None when not sampling), into
+    ``out`` when given (``noise_buffer``: the same numbers without a fresh 1.4 MB allocation per call)."""
     if not sample:
         return None
-    return torch.randn((horizon, batch, stoch), generator=generator, device=device, dtype=torch.float32)
+    return torch.randn((horizon, batch, stoch), generator=generator, device=device, dtype=torch.float32, out=out)
+
+
+def _scratch(f: FusedRSSM, key: tuple, make: Callable[[], object]) -> object:
+    """``f``'s cached scratch object for ``key`` and the calling thread, made on first use."""
+    key = (*key, threading.get_ident())
+    if key not in f.scratch:
+        if len(f.scratch) >= 8:  # many shapes (a sweep): keep memory bounded
+            f.scratch.clear()
+        f.scratch[key] = make()
+    return f.scratch[key]
+
+
+def noise_buffer(f: FusedRSSM, batch: int, horizon: int) -> Tensor:
+    """A cached ``[H, B, S]`` float32 tensor for ``draw_noise(out=...)``, one per thread: its contents last
+    until the next draw into it on that thread."""
+    S, device = f.sizes[1], f.w_h.device
+    return _scratch(f, ("noise", horizon, batch), lambda: torch.empty(horizon, batch, S, device=device))
 
 
 #: Rows of the reward head's input processed at a time (a multiple of the chunk): ~1000 rows keep its
@@ -220,13 +245,7 @@ class _Buffers:
 
 def buffers(f: FusedRSSM, C: int, H: int) -> _Buffers:
     """The cached scratch buffers for chunks of C rows and horizon H (one set per thread)."""
-    per_model = f.scratch
-    key = (C, H, threading.get_ident())
-    if key not in per_model:
-        if len(per_model) >= 8:  # many shapes (a sweep): keep memory bounded
-            per_model.clear()
-        per_model[key] = _Buffers(f, C, H, f.w_h.device)
-    return per_model[key]
+    return _scratch(f, ("chunks", C, H), lambda: _Buffers(f, C, H, f.w_h.device))
 
 
 def softplus_(x: Tensor, out: Tensor) -> Tensor:
@@ -416,7 +435,7 @@ def _imagine_c(lib: ctypes.CDLL, f: FusedRSSM, h0: Tensor, z0: Tensor, actions: 
         ft = None if feat is None else feat[r0:r1]
         n_ptr, n_st, n_ld = (None, 0, 0) if n is None else (n.data_ptr(), n.stride(0), n.stride(1))
         f_ptr, f_st, f_ld = (None, 0, 0) if ft is None else (ft.data_ptr(), ft.stride(1), ft.stride(0))
-        work = torch.empty(work_floats)  # held until the call returns: C only gets its address
+        work = _scratch(f, ("work", work_floats), lambda: torch.empty(work_floats))  # cached, so alive during the call
         lib.rssm_imagine(w, r1 - r0, H, R, h0[r0].data_ptr(), h0.stride(0), z0[r0].data_ptr(), z0.stride(0),
                          actions[r0].data_ptr(), n_ptr, n_st, n_ld, rewards[r0].data_ptr(), rewards.stride(0), f_ptr,
                          f_st, f_ld, work.data_ptr())  # fmt: skip
