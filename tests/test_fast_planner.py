@@ -203,6 +203,20 @@ def test_c_kernels_equal_the_eager_fast_path(sample: bool, B: int, chunk: int | 
 
 
 @needs_kernels
+def test_c_kernels_read_a_broadcast_belief_without_a_copy() -> None:
+    """One belief expanded over the rows (row stride 0, as LatentEvaluator passes it) gives what its copy does."""
+    model, B = small_model(), 29
+    f, one = fast.fused_weights(model), belief(model, 1)
+    wide = LatentState(one.deter.expand(B, -1), one.stoch.expand(B, -1))
+    assert wide.deter.stride(0) == 0
+    actions, noise = c_inputs(model, B, H, True)
+    r0, s0 = fast.imagine_rewards(f, LatentState(*(x.contiguous() for x in wide)), actions, noise, keep_states=True,
+                                  kernels=True)  # fmt: skip
+    r1, s1 = fast.imagine_rewards(f, wide, actions, noise, keep_states=True, kernels=True)
+    assert torch.equal(r1, r0) and torch.equal(s1.deter, s0.deter) and torch.equal(s1.stoch, s0.stoch)
+
+
+@needs_kernels
 @pytest.mark.parametrize("threads", [2, 3])
 def test_c_kernels_split_rows_over_torch_threads(threads: int) -> None:
     """With several torch threads the row blocks run as ranges on a pool: the same numbers as one call."""

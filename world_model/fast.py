@@ -421,7 +421,8 @@ _POOL: dict[int, ThreadPoolExecutor] = {}  # threads -> the pool that runs the C
 def _imagine_c(lib: ctypes.CDLL, f: FusedRSSM, h0: Tensor, z0: Tensor, actions: Tensor, noise: Tensor | None,
                rewards: Tensor, feat: Tensor | None) -> None:
     """All B rows through ``rssm_imagine``: ``actions [B, H, A]``, ``noise [H, B, S]`` -> ``rewards [B, H]`` and,
-    when given, ``feat [B, H, D + S]`` (every argument float32, contiguous where it is read as a block).
+    when given, ``feat [B, H, D + S]`` (every argument float32, contiguous where it is read as a block; ``h0``,
+    ``z0`` with unit column stride, rows at any stride).
 
     Rows are independent, so with ``torch.get_num_threads()`` > 1 the row blocks are split into that many
     ranges, one call each on a thread pool (ctypes releases the GIL): the C path uses the cores torch would."""
@@ -508,7 +509,9 @@ def imagine_rewards(
             noise = noise.to(device, torch.float32)
         lib = _kernels(kernels, fused)
         if lib is not None:
-            h0, z0, actions = h0.contiguous(), z0.contiguous(), actions.contiguous()
+            # start rows are copied in by C from any row stride (0 for one belief broadcast over the rows)
+            h0, z0 = (x if x.stride(-1) == 1 else x.contiguous() for x in (h0, z0))
+            actions = actions.contiguous()
             noise = None if noise is None else noise.contiguous()
             _imagine_c(lib, fused, h0, z0, actions, noise, rewards, feat_all)
         else:
