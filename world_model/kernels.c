@@ -213,19 +213,28 @@ static inline __m512 softplus16(__m512 x) {
 
 static inline v16 act16(v16 x, int act) { return act ? (v16)elu16((__m512)x) : x; }
 
-/* One 16-unit block of GRU outputs from its four pre-activation vectors (r, u, n's x part, n's h part) less
- * the biases b, and the previous state hp. */
-static inline void gru_out(float *restrict ho, v16 gr, v16 gu, v16 gx, v16 gh, const float *restrict b,
-                           const float *restrict hp) {
-    __m512 pr = _mm512_add_ps((__m512)gr, _mm512_loadu_ps(b));
-    __m512 pu = _mm512_add_ps((__m512)gu, _mm512_loadu_ps(b + VL));
-    __m512 xn = _mm512_add_ps((__m512)gx, _mm512_loadu_ps(b + 2 * VL));
-    __m512 hh = _mm512_add_ps((__m512)gh, _mm512_loadu_ps(b + 3 * VL));
-    __m512 r = sigmoid16(pr), u = sigmoid16(pu), h = _mm512_loadu_ps(hp);
-    /* tanh y = 2 / (1 + e^-2y) - 1 */
-    __m512 n = _mm512_fmsub_ps(_mm512_set1_ps(2.0f), inv1p_exp16(_mm512_fmadd_ps(r, hh, xn), -2.0f),
+/* The GRU outputs ho[r * ld] (16 units) of a micro-tile's mr rows from their pre-activations less the biases
+ * b: r, u and n's h part in registers (gr, gu, gh), n's x part in gx[r], and the previous state hp[r * ld].
+ * Phase by phase over the rows (all r, then u, then n, then h) rather than row after row: the rows'
+ * independent sigmoid chains sit next to each other in program order, which the out-of-order core
+ * overlaps better (~1-2 % of an evaluation). */
+static inline __attribute__((always_inline)) void gru_tile_out(int mr, const v16 *gr, const v16 *gu, const v16 *gh,
+                                                               const float (*gx)[3 * VL], const float *restrict b,
+                                                               const float *restrict hp, float *restrict ho,
+                                                               int64_t ld) {
+    __m512 r[MR_GRU], u[MR_GRU], n[MR_GRU];
+    for (int i = 0; i < mr; i++) r[i] = sigmoid16(_mm512_add_ps((__m512)gr[i], _mm512_loadu_ps(b)));
+    for (int i = 0; i < mr; i++) u[i] = sigmoid16(_mm512_add_ps((__m512)gu[i], _mm512_loadu_ps(b + VL)));
+    for (int i = 0; i < mr; i++) { /* tanh y = 2 / (1 + e^-2y) - 1 */
+        __m512 xn = _mm512_add_ps(_mm512_loadu_ps(gx[i] + 2 * VL), _mm512_loadu_ps(b + 2 * VL));
+        __m512 hh = _mm512_add_ps((__m512)gh[i], _mm512_loadu_ps(b + 3 * VL));
+        n[i] = _mm512_fmsub_ps(_mm512_set1_ps(2.0f), inv1p_exp16(_mm512_fmadd_ps(r[i], hh, xn), -2.0f),
                                _mm512_set1_ps(1.0f));
-    _mm512_storeu_ps(ho, _mm512_fmadd_ps(u, _mm512_sub_ps(h, n), n));
+    }
+    for (int i = 0; i < mr; i++) {
+        __m512 h = _mm512_loadu_ps(hp + i * ld);
+        _mm512_storeu_ps(ho + i * ld, _mm512_fmadd_ps(u[i], _mm512_sub_ps(h, n[i]), n[i]));
+    }
 }
 
 /* z[:n] = mean + (softplus(raw) + min_std) e[:n] (or mean when e is NULL) from acc = (mean, raw) - bias. */
@@ -249,13 +258,16 @@ static inline v16 act16(v16 x, int act) {
     return load16(t);
 }
 
-static inline void gru_out(float *restrict ho, v16 gr, v16 gu, v16 gx, v16 gh, const float *restrict b,
-                           const float *restrict hp) {
-    for (int j = 0; j < VL; j++) {
-        float pr = gr[j] + b[j], pu = gu[j] + b[VL + j], xn = gx[j] + b[2 * VL + j], hh = gh[j] + b[3 * VL + j];
-        float r = sigmoid_(pr), u = sigmoid_(pu);
-        float n = tanh_(xn + r * hh);
-        ho[j] = keep_nan(pr + pu + hh + xn + hp[j], n + u * (hp[j] - n));
+static inline void gru_tile_out(int mr, const v16 *gr, const v16 *gu, const v16 *gh, const float (*gx)[3 * VL],
+                                const float *restrict b, const float *restrict hp, float *restrict ho, int64_t ld) {
+    for (int i = 0; i < mr; i++) {
+        for (int j = 0; j < VL; j++) {
+            float pr = gr[i][j] + b[j], pu = gu[i][j] + b[VL + j];
+            float xn = gx[i][2 * VL + j] + b[2 * VL + j], hh = gh[i][j] + b[3 * VL + j], h = hp[i * ld + j];
+            float r = sigmoid_(pr), u = sigmoid_(pu);
+            float n = tanh_(xn + r * hh);
+            ho[i * ld + j] = keep_nan(pr + pu + hh + xn + h, n + u * (h - n));
+        }
     }
 }
 
@@ -424,14 +436,14 @@ static inline __attribute__((always_inline)) void tile_gru_n(const float *restri
             cn[r] += s * b2;
         }
     }
+    if (final) {
+        gru_tile_out(mr, cr, cu, cn, acc, b, hp, ho, ld);
+        return;
+    }
     for (int r = 0; r < mr; r++) {
-        if (final) {
-            gru_out(ho + r * ld, cr[r], cu[r], load16(acc[r] + 2 * VL), cn[r], b, hp + r * ld);
-        } else {
-            store16(acc[r], cr[r]);
-            store16(acc[r] + VL, cu[r]);
-            store16(acc[r] + 2 * VL, cn[r]);
-        }
+        store16(acc[r], cr[r]);
+        store16(acc[r] + VL, cu[r]);
+        store16(acc[r] + 2 * VL, cn[r]);
     }
 }
 
