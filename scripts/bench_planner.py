@@ -102,12 +102,13 @@ def main(argv: list[str] | None = None) -> int:
     scaling: dict[str, list[dict]] = {}
     for key, values in sweeps.items():
         rows = []
-        for value in values:
-            problem = base.but(**{key: value})
-            ours = pb.OurPlanner(model, pb.random_belief(model, problem.envs), problem)
-            runs = [pb.timed(lambda ours=ours: (ours(), pb._sync(args.device))) for _ in range(sweep_repeats)]
-            bar.update(sweep_repeats)
-            s = pb.summarize(runs, clock)
+        problems = {value: base.but(**{key: value}) for value in values}
+        # round-robin over the sweep's points, so that a slow spell of the shared machine hits one round of
+        # several points rather than every repeat of one
+        planners = {value: pb.OurPlanner(model, pb.random_belief(model, p.envs), p) for value, p in problems.items()}
+        sweep_runs = pb.interleaved(planners, sweep_repeats, args.device, on_step=bar.update, warm_up=False)
+        for value, problem in problems.items():
+            s = pb.summarize(sweep_runs[value], clock)
             rows.append(
                 {
                     key: value,

@@ -142,6 +142,9 @@ def test_bench_contenders_plan_within_bounds() -> None:
         action = fn().reshape(-1)
         assert action.shape == (A,) and bool(((action >= -1) & (action <= 1)).all()), (name, action)
         assert len(runs[name]) == 1 and runs[name][0].wall > 0
+    calls: list[int] = []
+    timed = pb.interleaved({1: lambda: calls.append(1), 2: lambda: calls.append(2)}, repeats=2, warm_up=False)
+    assert calls == [1, 2, 2, 1] and [len(v) for v in timed.values()] == [2, 2]  # no untimed runs, alternating
     fit = pb.fit_overhead([(1.0, 3.0), (2.0, 5.0), (4.0, 9.0)])
     assert fit["fixed_s"] == pytest.approx(1.0) and fit["per_unit_s"] == pytest.approx(2.0)
 

@@ -26,6 +26,7 @@ import statistics
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeVar
 
 import torch
 import torch.nn.functional as F
@@ -38,6 +39,7 @@ from world_model.fast import DEFAULT_CHUNK
 from world_model.rssm import RSSM, LatentState
 
 CLOCKS = ("wall", "cpu")
+K = TypeVar("K")
 
 
 @dataclass(frozen=True)
@@ -303,17 +305,19 @@ class TorchRLPlanner:
 
 # ----------------------------------------------------------------------------- runs
 def interleaved(
-    contenders: dict[str, Callable[[], object]],
+    contenders: dict[K, Callable[[], object]],
     repeats: int,
     device: str = "cpu",
     on_step: Callable[[], None] | None = None,
-) -> dict[str, list[Timing]]:
+    warm_up: bool = True,
+) -> dict[K, list[Timing]]:
     """Time each contender ``repeats`` times, round-robin, so drift in the machine's load hits all alike.
 
-    Each contender runs once untimed first (warm-up: first-call allocations, caches)."""
-    for fn in contenders.values():
-        fn()
-    out: dict[str, list[Timing]] = {k: [] for k in contenders}
+    With ``warm_up`` each contender runs once untimed first (first-call allocations, caches)."""
+    if warm_up:
+        for fn in contenders.values():
+            fn()
+    out: dict[K, list[Timing]] = {k: [] for k in contenders}
     for r in range(repeats):
         names = list(contenders) if r % 2 == 0 else list(reversed(contenders))
         for name in names:
