@@ -317,26 +317,21 @@ static inline __attribute__((always_inline)) void tile_dense_n(const float *rest
                                                                float *restrict out, int64_t ldo, int mr) {
     v16 c0[MR], c1[MR];
     for (int r = 0; r < mr; r++) c0[r] = c1[r] = (v16){0};
-    for (int64_t k = 0; k < K1; k++) {
-        v16 x0 = load16(b0 + k * ldb);
-        v16 x1 = nv == 2 ? load16(b1 + k * ldb) : x0;
+    const float *restrict as[2] = {a1, a2};
+    const int64_t lds[2] = {ld1, ld2}, Ks[2] = {K1, K2};
+    for (int part = 0; part < 2; part++) { /* a1's K1 rows of B, then a2's K2 */
+        const float *restrict a = as[part];
+        for (int64_t k = 0; k < Ks[part]; k++) {
+            v16 x0 = load16(b0 + k * ldb);
+            v16 x1 = nv == 2 ? load16(b1 + k * ldb) : x0;
 #pragma GCC unroll 12
-        for (int r = 0; r < mr; r++) {
-            float s = a1[r * ld1 + k];
-            c0[r] += s * x0;
-            if (nv == 2) c1[r] += s * x1;
+            for (int r = 0; r < mr; r++) {
+                float s = a[r * lds[part] + k];
+                c0[r] += s * x0;
+                if (nv == 2) c1[r] += s * x1;
+            }
         }
-    }
-    b0 += K1 * ldb, b1 += K1 * ldb;
-    for (int64_t k = 0; k < K2; k++) {
-        v16 x0 = load16(b0 + k * ldb);
-        v16 x1 = nv == 2 ? load16(b1 + k * ldb) : x0;
-#pragma GCC unroll 12
-        for (int r = 0; r < mr; r++) {
-            float s = a2[r * ld2 + k];
-            c0[r] += s * x0;
-            if (nv == 2) c1[r] += s * x1;
-        }
+        b0 += Ks[part] * ldb, b1 += Ks[part] * ldb;
     }
     for (int r = 0; r < mr; r++) {
         if (epi == EPI_STORE) {
