@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import platform
+import subprocess
+import sys
 
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import one_line_error, run_script
+from conftest import ROOT, one_line_error, run_script
 from torch import Tensor, nn
 
 import planner
@@ -311,6 +313,23 @@ def test_c_kernels_portable_build_without_avx512(monkeypatch: pytest.MonkeyPatch
     test_c_kernels_keep_nan_and_match_torch_activations()
     for place in NAN_PLACES:
         test_c_kernels_give_nan_wherever_eager_torch_does(place)
+
+
+@needs_kernels
+@pytest.mark.skipif(platform.machine() != "x86_64", reason="the profile build reads the x86 time-stamp counter")
+def test_kernel_ab_times_two_builds_and_profiles_the_stages() -> None:
+    """The developers' A/B tool (benchmarks/kernel_ab.py): same source twice -> same rewards, a stage profile."""
+    src, tool = str(ROOT / "world_model" / "kernels.c"), str(ROOT / "benchmarks" / "kernel_ab.py")
+    args = ["--rounds", "1", "--population", "8", "--horizon", "2", "--profile", src, src]
+    run = subprocess.run([sys.executable, tool, *args], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    lines = run.stdout.splitlines()
+    assert sum("max |reward - first's| 0.00e+00" in line for line in lines) == 2, run.stdout
+    header = next(i for i, line in enumerate(lines) if "gru_input" in line)
+    cycles = [float(x) for x in lines[header + 1].split()[1:]]
+    assert len(cycles) == 4 + 3 + 1 and all(c > 0 for c in cycles), lines[header + 1]  # 3 head layers, total
+    bad = subprocess.run([sys.executable, tool, "no-such-rev"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 1 and "neither a file nor a git revision" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_a_reward_head_too_deep_for_the_c_path_runs_eager() -> None:

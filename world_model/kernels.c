@@ -300,6 +300,24 @@ typedef struct {
 
 static inline int64_t pad16(int64_t n) { return (n + VL - 1) / VL * VL; }
 
+/* -DLATENT_MPC_PROFILE (through $LATENT_MPC_CFLAGS) builds a copy that sums the time-stamp counter over each
+ * stage of a step into rssm_profile_cycles: the GRU input layer, the GRU, the prior's two layers (the
+ * second with the sample) and the reward head's layers (benchmarks/kernel_ab.py --profile reads it). */
+#ifdef LATENT_MPC_PROFILE
+#include <x86intrin.h>
+uint64_t rssm_profile_cycles[4 + MAX_HEAD];
+#define PROFILE_START uint64_t prof_t0 = __rdtsc();
+#define PROFILE_STAGE(i)                                  \
+    {                                                     \
+        uint64_t prof_t1 = __rdtsc();                     \
+        rssm_profile_cycles[i] += prof_t1 - prof_t0;      \
+        prof_t0 = prof_t1;                                \
+    }
+#else
+#define PROFILE_START
+#define PROFILE_STAGE(i)
+#endif
+
 /* Rows of the micro-tile that starts ``left`` rows before the block's end: ``full``, or the shorter rest. */
 static inline int tile_rows(int64_t left, int full) { return left < full ? (int)left : full; }
 
@@ -505,7 +523,9 @@ void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, con
         }
         for (int64_t t = 0; t < H; t++) {
             float *hp = hb[t & 1], *hn = hb[(t + 1) & 1];
+            PROFILE_START
             dense_layer(zb, Sp, S, ab + t * A, H * A, A, w->w_x, w->b_x, U, R, 1, xb, Up);
+            PROFILE_STAGE(0)
             /* h = GRU(x, h_prev) */
             for (int64_t jb = 0; jb < Dp / VL; jb++) {
                 const float *wx = w->w_gx + jb * U * 48, *wh = w->w_gh + jb * D * 48, *b = w->b_g + jb * 64;
@@ -515,7 +535,9 @@ void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, con
                     tile_gru(hp + i * Dp, Dp, D, wh, 1, gacc + i, b, hp + i * Dp + jb * VL, hn + i * Dp + jb * VL, Dp,
                              tile_rows(R - i, MR_GRU));
             }
+            PROFILE_STAGE(1)
             dense_layer(hn, Dp, D, NULL, 0, 0, w->w_p1, w->b_p1, U, R, 1, pb, Up);
+            PROFILE_STAGE(2)
             /* z = mean + (softplus(raw) + min_std) e */
             for (int64_t sb = 0; sb < Sp / VL; sb++) {
                 const float *b0 = w->w_p2 + sb * U * 2 * VL, *b = w->b_p2 + sb * 2 * VL;
@@ -530,6 +552,7 @@ void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, con
                     }
                 }
             }
+            PROFILE_STAGE(3)
             /* the reward head on [h_t, z_t] */
             const float *y = hn;
             int64_t ld_y = Dp, K = D;
@@ -538,6 +561,7 @@ void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, con
                 dense_layer(y, ld_y, K, l == 0 ? zb : NULL, Sp, l == 0 ? S : 0, w->w_head[l], w->b_head[l],
                             w->head_width[l], R, !last, yb[l & 1], Wp);
                 y = yb[l & 1], ld_y = Wp, K = w->head_width[l];
+                PROFILE_STAGE(4 + l)
             }
             for (int64_t r = 0; r < m; r++) rewards[(r0 + r) * ld_r + t] = y[r * Wp];
             if (feat) {
