@@ -63,6 +63,34 @@ def test_noise_drawn_into_the_cached_buffer_is_the_same_draw() -> None:
     assert torch.equal(into, fresh)
 
 
+@pytest.mark.parametrize("kernels", [None, False])
+def test_evaluating_first_under_inference_mode_then_outside_it(kernels: bool | None) -> None:
+    """The cached noise and scratch buffers made under inference mode still serve calls outside it."""
+    model = small_model(seed=5)  # fresh, so its caches are first filled under inference mode
+    start, cands = belief(model, 1), torch.rand(7, H, A, generator=torch.Generator().manual_seed(4)) * 2 - 1
+    with torch.inference_mode():
+        inside = LatentEvaluator(model, start, H, kernels=kernels).evaluate(cands)
+    outside = LatentEvaluator(model, start, H, kernels=kernels).evaluate(cands)
+    assert torch.equal(inside, outside)
+
+
+@pytest.mark.parametrize("kernels", [None, False])
+def test_the_fast_path_is_float32_whatever_the_default_dtype(kernels: bool | None) -> None:
+    """Buffers handed to C as float32 pointers are float32 even under torch.set_default_dtype(float64)."""
+    model, cands = small_model(), torch.rand(7, H, A, generator=torch.Generator().manual_seed(4)) * 2 - 1
+    start = belief(model, 1)
+    ref = LatentEvaluator(model, start, H, fast=False).evaluate(cands)
+    before = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        fast.clear_caches(model)
+        got = LatentEvaluator(model, start, H, kernels=kernels).evaluate(cands)
+    finally:
+        torch.set_default_dtype(before)
+    assert got.dtype == torch.float32
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
+
+
 def test_latent_evaluator_fast_equals_plain_with_envs_and_particles() -> None:
     model, E, N = small_model(), 2, 6
     beliefs = belief(model, E)

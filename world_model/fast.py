@@ -190,21 +190,36 @@ def draw_noise(
     return torch.randn((horizon, batch, stoch), generator=generator, device=device, dtype=torch.float32, out=out)
 
 
+#: Scratch objects a thread keeps per fused model before it drops its own (a sweep over many shapes).
+SCRATCH_PER_THREAD = 8
+
+
 def _scratch(f: FusedRSSM, key: tuple, make: Callable[[], object]) -> object:
-    """``f``'s cached scratch object for ``key`` and the calling thread, made on first use."""
-    key = (*key, threading.get_ident())
-    if key not in f.scratch:
-        if len(f.scratch) >= 8:  # many shapes (a sweep): keep memory bounded
-            f.scratch.clear()
-        f.scratch[key] = make()
-    return f.scratch[key]
+    """``f``'s cached scratch object for ``key`` and the calling thread, made on first use. A thread only
+    ever drops its own entries, so one in use by another thread stays cached (and alive in its caller)."""
+    ident = threading.get_ident()
+    key = (*key, ident)
+    obj = f.scratch.get(key)
+    if obj is None:
+        mine = [k for k in list(f.scratch) if k[-1] == ident]
+        if len(mine) >= SCRATCH_PER_THREAD:
+            for k in mine:
+                f.scratch.pop(k, None)
+        obj = f.scratch[key] = make()
+    return obj
 
 
 def noise_buffer(f: FusedRSSM, batch: int, horizon: int) -> Tensor:
     """A cached ``[H, B, S]`` float32 tensor for ``draw_noise(out=...)``, one per thread: its contents last
-    until the next draw into it on that thread."""
+    until the next draw into it on that thread. A normal tensor even when first asked for under
+    ``torch.inference_mode()``, so that draws outside it may still write it."""
     S, device = f.sizes[1], f.w_h.device
-    return _scratch(f, ("noise", horizon, batch), lambda: torch.empty(horizon, batch, S, device=device))
+
+    def make() -> Tensor:
+        with torch.inference_mode(False):
+            return torch.empty(horizon, batch, S, device=device, dtype=torch.float32)
+
+    return _scratch(f, ("noise", horizon, batch), make)
 
 
 #: Rows of the reward head's input processed at a time (a multiple of the chunk): ~1000 rows keep its
@@ -233,7 +248,8 @@ class _Buffers:
             "scratch": lambda c: (R * c, max([U, *widths])), "reward": lambda c: (H * c, 1),
             **{f"hidden{i}": (lambda c, w=w: (R * c, w)) for i, w in enumerate(widths)},
         }  # fmt: skip
-        self.flat = {k: torch.empty(math.prod(shape(C)), device=device) for k, shape in self.shapes.items()}
+        self.flat = {k: torch.empty(math.prod(shape(C)), device=device, dtype=f.w_h.dtype)
+                     for k, shape in self.shapes.items()}  # fmt: skip
 
     def take(self, c: int) -> dict[str, Tensor]:
         out = {}
@@ -436,7 +452,8 @@ def _imagine_c(lib: ctypes.CDLL, f: FusedRSSM, h0: Tensor, z0: Tensor, actions: 
         ft = None if feat is None else feat[r0:r1]
         n_ptr, n_st, n_ld = (None, 0, 0) if n is None else (n.data_ptr(), n.stride(0), n.stride(1))
         f_ptr, f_st, f_ld = (None, 0, 0) if ft is None else (ft.data_ptr(), ft.stride(1), ft.stride(0))
-        work = _scratch(f, ("work", work_floats), lambda: torch.empty(work_floats))  # cached, so alive during the call
+        # cached per thread; the local name keeps it alive through the call even if the cache drops it
+        work = _scratch(f, ("work", work_floats), lambda: torch.empty(work_floats, dtype=torch.float32))
         lib.rssm_imagine(w, r1 - r0, H, R, h0[r0].data_ptr(), h0.stride(0), z0[r0].data_ptr(), z0.stride(0),
                          actions[r0].data_ptr(), n_ptr, n_st, n_ld, rewards[r0].data_ptr(), rewards.stride(0), f_ptr,
                          f_st, f_ld, work.data_ptr())  # fmt: skip
@@ -500,8 +517,8 @@ def imagine_rewards(
     device = fused.w_h.device
     C = B if chunk is None else max(1, min(int(chunk), B))
     # Outputs are allocated outside inference mode so callers may use them freely (in-place ops, autograd).
-    rewards = torch.empty(B, H, device=device)
-    feat_all = torch.empty(B, H, D + S, device=device) if keep_states else None
+    rewards = torch.empty(B, H, device=device, dtype=torch.float32)  # float32 whatever the default dtype: C writes it
+    feat_all = torch.empty(B, H, D + S, device=device, dtype=torch.float32) if keep_states else None
     with torch.inference_mode():
         actions = actions.to(device, torch.float32)
         h0, z0 = start.deter.to(device, torch.float32), start.stoch.to(device, torch.float32)
