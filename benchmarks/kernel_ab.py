@@ -9,7 +9,8 @@ H steps, prior noise, random PlaNet-size weights) is then timed per source in al
 the shared machine's drift hits all alike, by process CPU time, one torch thread. It prints the best and
 median per source and the largest difference of their rewards from the first source's. ``--profile``
 builds with -DLATENT_MPC_PROFILE (x86) and prints the time-stamp-counter cycles per imagined transition
-of each stage, best over the rounds.
+of each stage, the best of the rounds for each, and their sum. Older revisions are driven with the
+current weight packing (``fast.pack_weights``): a layout change would show in the rewards column.
 """
 
 from __future__ import annotations
@@ -109,7 +110,7 @@ def main() -> None:
     if args.profile:
         n_stage = 4 + len(f.reward)
         print("TSC cycles per imagined transition, best of the rounds:")
-        print(" " * width + "".join(f"{name:>15s}" for name in STAGES[:n_stage]) + "          total")
+        print(" " * width + "".join(f"{name:>15s}" for name in STAGES[:n_stage]) + "  sum of stages")
         for i, s in enumerate(args.sources):
             if not stages[i]:
                 print(f"{s:{width}s}  (no profile stages in this kernels.c)")

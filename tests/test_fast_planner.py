@@ -236,7 +236,7 @@ def test_c_kernels_equal_the_eager_fast_path(sample: bool, B: int, chunk: int | 
 
 
 @needs_kernels
-def test_c_kernels_read_a_broadcast_belief_without_a_copy() -> None:
+def test_c_kernels_read_a_broadcast_belief_without_a_copy(monkeypatch: pytest.MonkeyPatch) -> None:
     """One belief expanded over the rows (row stride 0, as LatentEvaluator passes it) gives what its copy does."""
     model, B = small_model(), 29
     f, one = fast.fused_weights(model), belief(model, 1)
@@ -245,7 +245,17 @@ def test_c_kernels_read_a_broadcast_belief_without_a_copy() -> None:
     actions, noise = c_inputs(model, B, H, True)
     r0, s0 = fast.imagine_rewards(f, LatentState(*(x.contiguous() for x in wide)), actions, noise, keep_states=True,
                                   kernels=True)  # fmt: skip
+    copied: list[tuple[int, ...]] = []
+    real = torch.Tensor.contiguous
+
+    def spy(self: Tensor, *args: object, **kwargs: object) -> Tensor:
+        if self.dim() == 2 and self.stride(0) == 0:
+            copied.append(tuple(self.shape))
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.Tensor, "contiguous", spy)
     r1, s1 = fast.imagine_rewards(f, wide, actions, noise, keep_states=True, kernels=True)
+    assert not copied, f"the broadcast belief was copied: {copied}"
     assert torch.equal(r1, r0) and torch.equal(s1.deter, s0.deter) and torch.equal(s1.stoch, s0.stoch)
 
 
@@ -328,6 +338,28 @@ def test_c_kernels_give_nan_wherever_eager_torch_does(place: str) -> None:
     torch.testing.assert_close(r1[~torch.isnan(r0)], r0[~torch.isnan(r0)], rtol=1e-5, atol=1e-5)
 
 
+INF_PLACES = {
+    "+inf GRU input bias (ELU)": lambda m: m.pre_gru[0].bias.data.__setitem__(0, float("inf")),
+    "-inf GRU input bias (ELU)": lambda m: m.pre_gru[0].bias.data.__setitem__(0, -float("inf")),
+    "+inf GRU gate bias": lambda m: m.gru.bias_ih.data.__setitem__(1, float("inf")),
+    "-inf prior std bias (softplus)": lambda m: m.prior_net[-1].bias.data.__setitem__(m.stoch_size, -float("inf")),
+}
+
+
+@needs_kernels
+@pytest.mark.parametrize("place", list(INF_PLACES))
+def test_c_kernels_treat_an_infinity_as_eager_torch_does(place: str) -> None:
+    """Saturated activations (sigmoid, tanh, ELU, softplus of ±inf) are finite where torch's are."""
+    model, B = small_model(), 9
+    start = belief(model, B)
+    actions, noise = c_inputs(model, B, H, True)
+    INF_PLACES[place](model)
+    f = fast.fused_weights(model)
+    r0, _ = fast.imagine_rewards(f, start, actions, noise, kernels=False)
+    r1, _ = fast.imagine_rewards(f, start, actions, noise, kernels=True)
+    torch.testing.assert_close(r1, r0, rtol=1e-5, atol=1e-5, equal_nan=True)
+
+
 @needs_kernels
 @pytest.mark.skipif(platform.machine() != "x86_64", reason="-mno-avx512f is an x86 flag")
 def test_c_kernels_portable_build_without_avx512(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
@@ -341,21 +373,26 @@ def test_c_kernels_portable_build_without_avx512(monkeypatch: pytest.MonkeyPatch
     test_c_kernels_keep_nan_and_match_torch_activations()
     for place in NAN_PLACES:
         test_c_kernels_give_nan_wherever_eager_torch_does(place)
+    for place in INF_PLACES:
+        test_c_kernels_treat_an_infinity_as_eager_torch_does(place)
 
 
 @needs_kernels
 @pytest.mark.skipif(platform.machine() != "x86_64", reason="the profile build reads the x86 time-stamp counter")
-def test_kernel_ab_times_two_builds_and_profiles_the_stages() -> None:
+def test_kernel_ab_times_two_builds_and_profiles_the_stages(tmp_path) -> None:
     """The developers' A/B tool (benchmarks/kernel_ab.py): same source twice -> same rewards, a stage profile."""
-    src, tool = str(ROOT / "world_model" / "kernels.c"), str(ROOT / "benchmarks" / "kernel_ab.py")
-    args = ["--rounds", "1", "--population", "8", "--horizon", "2", "--profile", src, src]
-    run = subprocess.run([sys.executable, tool, *args], capture_output=True, text=True, timeout=300)
+    src, tool = ROOT / "world_model" / "kernels.c", str(ROOT / "benchmarks" / "kernel_ab.py")
+    changed = tmp_path / "changed.c"  # exp's leading coefficient nudged: different rewards
+    changed.write_text(src.read_text().replace("1.383683062158525e-3f", "1.6e-3f", 1))
+    args = ["--rounds", "1", "--population", "8", "--horizon", "2", "--profile", src, src, changed]
+    run = subprocess.run([sys.executable, tool, *map(str, args)], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
     lines = run.stdout.splitlines()
-    assert sum("max |reward - first's| 0.00e+00" in line for line in lines) == 2, run.stdout
+    diffs = [float(line.rsplit(" ", 1)[1]) for line in lines if "max |reward - first's|" in line]
+    assert len(diffs) == 3 and diffs[0] == diffs[1] == 0.0 and diffs[2] > 0.0, run.stdout
     header = next(i for i, line in enumerate(lines) if "gru_input" in line)
     cycles = [float(x) for x in lines[header + 1].split()[1:]]
-    assert len(cycles) == 4 + 3 + 1 and all(c > 0 for c in cycles), lines[header + 1]  # 3 head layers, total
+    assert len(cycles) == 4 + 3 + 1 and all(c > 0 for c in cycles), lines[header + 1]  # 3 head layers, their sum
     bad = subprocess.run([sys.executable, tool, "no-such-rev"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 1 and "neither a file nor a git revision" in bad.stderr and "Traceback" not in bad.stderr
 

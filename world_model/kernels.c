@@ -7,7 +7,7 @@
  * intrinsic versions. GCC only if-converts the clamps and selects under -ffinite-math-only
  * -fno-signed-zeros (no reassociation: the polynomials are evaluated as written), so the scalar code handles
  * NaN by integer tests the compiler cannot fold (the AVX-512 code by clamps in inline asm): a NaN among the
- * inputs gives NaN outputs, which the MPC's non-finite check relies on. Accuracy: exp within ~2 ulp, so activations agree with
+ * inputs gives NaN outputs, which the MPC's non-finite check relies on, and an inf gives what torch gives. Accuracy: exp within ~2 ulp, so activations agree with
  * torch's to ~1e-6.
  *
  * All matrices are row-major float32 with a row stride (ld, in elements) of their own.
@@ -27,11 +27,18 @@ static inline uint32_t to_bits(float f) {
     return i;
 }
 
-/* y, or the probe (a sum of the inputs) where that is NaN; a bit blend, since GCC does not if-convert
- * a float select on an integer test. */
-static inline float keep_nan(float probe, float y) {
-    uint32_t nan = -(uint32_t)((to_bits(probe) & 0x7fffffffu) > 0x7f800000u);
-    return from_bits((to_bits(probe) & nan) | (to_bits(y) & ~nan));
+/* y, or x where x is NaN; a bit blend, since GCC does not if-convert a float select on an integer test. */
+static inline float keep_nan(float x, float y) {
+    uint32_t nan = -(uint32_t)((to_bits(x) & 0x7fffffffu) > 0x7f800000u);
+    return from_bits((to_bits(x) & nan) | (to_bits(y) & ~nan));
+}
+
+/* nan_if(nan_in(a) | nan_in(b) | ..., y): y, or NaN where any input is NaN. Each input is tested on its
+ * own: a probe sum of them would be NaN for inf - inf, where torch's result is finite. */
+static inline uint32_t nan_in(float x) { return (to_bits(x) & 0x7fffffffu) > 0x7f800000u; }
+static inline float nan_if(uint32_t any, float y) {
+    uint32_t m = -any;
+    return from_bits((0x7fc00000u & m) | (to_bits(y) & ~m));
 }
 
 static inline float exp_(float x) {
@@ -115,13 +122,14 @@ static inline v16 load16(const float *p) {
 
 static inline void store16(float *p, v16 v) { memcpy(p, &v, sizeof v); }
 
-/* The epilogues' activations on 16 lanes. With AVX-512, exp is roundscale + a polynomial + scalef
- * (no integer tricks, no clamps but the argument's), and 1/d is rcp14 + one Newton step (~1 ulp) instead
- * of a division: a PlaNet evaluation ~5 % faster. NaN passes through every op but the clamps, and those
- * are vmaxps/vminps in inline asm with the argument as the source returned on NaN: under
- * -ffinite-math-only GCC would treat the intrinsics as commutative and may swap their operands, and the
- * integer NaN tests this replaced cost ~1 % of an evaluation. Without AVX-512, the scalar code above
- * (with keep_nan), vectorized by GCC. */
+/* The epilogues' activations on 16 lanes. With AVX-512, exp is a rounding by the 1.5 * 2^23 trick, a
+ * polynomial and scalef (no clamps but the argument's), and 1/d is rcp14 + one Newton step (~1 ulp)
+ * instead of a division: a PlaNet evaluation ~5 % faster. NaN passes through every op but the clamps;
+ * those are vmaxps/vminps in inline asm with the argument as the source returned on NaN (under
+ * -ffinite-math-only GCC would treat the intrinsics as commutative and may swap their operands), or, where
+ * a plain min/max may drop a NaN (elu16's inner clamp), a later max_keep restores it. The integer NaN
+ * tests this replaced cost ~1 % of an evaluation. Without AVX-512, the scalar code above (with its NaN
+ * tests), vectorized by GCC. */
 #if defined(__AVX512F__)
 #include <immintrin.h>
 
@@ -266,7 +274,7 @@ static inline void gru_tile_out(int mr, const v16 *gr, const v16 *gu, const v16 
             float xn = gx[i][2 * VL + j] + b[2 * VL + j], hh = gh[i][j] + b[3 * VL + j], h = hp[i * ld + j];
             float r = sigmoid_(pr), u = sigmoid_(pu);
             float n = tanh_(xn + r * hh);
-            ho[i * ld + j] = keep_nan(pr + pu + hh + xn + h, n + u * (h - n));
+            ho[i * ld + j] = nan_if(nan_in(pr) | nan_in(pu) | nan_in(xn) | nan_in(hh) | nan_in(h), n + u * (h - n));
         }
     }
 }
@@ -276,7 +284,7 @@ static inline void prior_sample(float *restrict z, const float *restrict acc, co
     if (e) {
         for (int64_t j = 0; j < n; j++) {
             float mean = acc[j] + b[j], raw = acc[VL + j] + b[VL + j];
-            z[j] = keep_nan(mean + raw + e[j], mean + (softplus_(raw) + min_std) * e[j]);
+            z[j] = nan_if(nan_in(mean) | nan_in(raw) | nan_in(e[j]), mean + (softplus_(raw) + min_std) * e[j]);
         }
     } else {
         for (int64_t j = 0; j < n; j++) z[j] = acc[j] + b[j];
