@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     main_runs = pb.interleaved(main_set, repeats, args.device, on_step=bar.update)
     small_runs = pb.interleaved(small_set, small_repeats, args.device, on_step=bar.update)
     bar.update(len(main_set) + len(small_set))  # the warm-ups
-    memory = {name: pb.peak_tensor_memory(fn) for name, fn in contenders(base, ablation=False).items()}
+    memory = {name: pb.peak_tensor_memory(fn, args.device) for name, fn in contenders(base, ablation=False).items()}
     memory["process_max_rss_mib"] = pb.process_max_rss_mib()
     peak_again = pb.matmul_peak(repeats=3 if args.quick else 5, device=args.device)  # the peak, after the drift too
     bar.update()

@@ -153,13 +153,23 @@ def _sync(device: str | torch.device) -> None:
 
 
 # ----------------------------------------------------------------------------- memory
-def peak_tensor_memory(fn: Callable[[], object]) -> dict[str, float | str]:
+def peak_tensor_memory(fn: Callable[[], object], device: str = "cpu") -> dict[str, float | str]:
     """Peak bytes of live torch tensors allocated while ``fn`` runs (MiB), from torch.profiler's memory events.
 
     Every allocation and free is attributed to the innermost op (its self memory) or to a ``[memory]``
     event; their running sum in time order is the live total, its maximum the peak. Tensors alive before
-    ``fn`` (weights, caches already built) are not counted; clear caches first to include them.
+    ``fn`` (weights, caches already built) are not counted; clear caches first to include them. On CUDA,
+    the caching allocator's own peak counter over ``fn`` instead (the CPU profiler does not see it).
     """
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
+        before = torch.cuda.memory_allocated()
+        torch.cuda.reset_peak_memory_stats()
+        fn()
+        torch.cuda.synchronize()
+        peak = torch.cuda.max_memory_allocated() - before
+        return {"peak_tensor_mib": peak / 2**20, "method": "torch.cuda.max_memory_allocated over one decision "
+                "less what was allocated before it, caches cleared first"}  # fmt: skip
     from torch.profiler import ProfilerActivity, profile
 
     with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
