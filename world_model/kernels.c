@@ -7,8 +7,8 @@
  * intrinsic versions. GCC only if-converts the clamps and selects under -ffinite-math-only
  * -fno-signed-zeros (no reassociation: the polynomials are evaluated as written), so the scalar code handles
  * NaN by integer tests the compiler cannot fold (the AVX-512 code by clamps in inline asm): a NaN among the
- * inputs gives NaN outputs, which the MPC's non-finite check relies on, and an inf gives what torch gives. Accuracy: exp within ~2 ulp, so activations agree with
- * torch's to ~1e-6.
+ * inputs gives NaN outputs, which the MPC's non-finite check relies on, and an inf gives what torch gives.
+ * Accuracy: exp within ~2 ulp, so activations agree with torch's to ~1e-6.
  *
  * All matrices are row-major float32 with a row stride (ld, in elements) of their own.
  */
@@ -27,15 +27,17 @@ static inline uint32_t to_bits(float f) {
     return i;
 }
 
+/* 1 where x is NaN: an integer test, which GCC cannot fold away under -ffinite-math-only. */
+static inline uint32_t nan_in(float x) { return (to_bits(x) & 0x7fffffffu) > 0x7f800000u; }
+
 /* y, or x where x is NaN; a bit blend, since GCC does not if-convert a float select on an integer test. */
 static inline float keep_nan(float x, float y) {
-    uint32_t nan = -(uint32_t)((to_bits(x) & 0x7fffffffu) > 0x7f800000u);
+    uint32_t nan = -nan_in(x);
     return from_bits((to_bits(x) & nan) | (to_bits(y) & ~nan));
 }
 
 /* nan_if(nan_in(a) | nan_in(b) | ..., y): y, or NaN where any input is NaN. Each input is tested on its
  * own: a probe sum of them would be NaN for inf - inf, where torch's result is finite. */
-static inline uint32_t nan_in(float x) { return (to_bits(x) & 0x7fffffffu) > 0x7f800000u; }
 static inline float nan_if(uint32_t any, float y) {
     uint32_t m = -any;
     return from_bits((0x7fc00000u & m) | (to_bits(y) & ~m));
@@ -215,7 +217,7 @@ static inline __m512 log12_16(__m512 y) {
 
 /* softplus(x) = max(x, 0) + ln(1 + e^-|x|) */
 static inline __m512 softplus16(__m512 x) {
-    __m512 e = exp16(_mm512_sub_ps(_mm512_setzero_ps(), _mm512_abs_ps(x)));
+    __m512 e = exp16s(_mm512_abs_ps(x), -1.0f);
     return _mm512_add_ps(max_keep(_mm512_setzero_ps(), x), log12_16(_mm512_add_ps(_mm512_set1_ps(1.0f), e)));
 }
 
