@@ -5,6 +5,7 @@ from __future__ import annotations
 import platform
 import subprocess
 import sys
+from collections.abc import Callable
 
 import pytest
 import torch
@@ -321,28 +322,35 @@ NAN_PLACES = {
 }
 
 
+def eager_and_c_rewards(spoil: Callable[[RSSM, Tensor, LatentState], None]) -> tuple[Tensor, Tensor]:
+    """Rewards of the eager and the C path from the same inputs after ``spoil(model, noise, start)``."""
+    model, B = small_model(), 9
+    start = belief(model, B)
+    actions, noise = c_inputs(model, B, H, True)
+    spoil(model, noise, start)
+    f = fast.fused_weights(model)
+    r0, _ = fast.imagine_rewards(f, start, actions, noise, kernels=False)
+    r1, _ = fast.imagine_rewards(f, start, actions, noise, kernels=True)
+    return r0, r1
+
+
 @needs_kernels
 @pytest.mark.parametrize("place", list(NAN_PLACES))
 def test_c_kernels_give_nan_wherever_eager_torch_does(place: str) -> None:
     """A NaN in any layer's weights, a start state or the noise reaches the same rewards on both paths
     (the clamps in the C activations must not turn it into finite numbers)."""
-    model, B = small_model(), 9
-    start = belief(model, B)
-    actions, noise = c_inputs(model, B, H, True)
-    NAN_PLACES[place](model, noise, start)
-    f = fast.fused_weights(model)
-    r0, _ = fast.imagine_rewards(f, start, actions, noise, kernels=False)
-    r1, _ = fast.imagine_rewards(f, start, actions, noise, kernels=True)
+    r0, r1 = eager_and_c_rewards(NAN_PLACES[place])
     assert torch.isnan(r0).any(), "the NaN should reach some reward"
     assert torch.equal(torch.isnan(r1), torch.isnan(r0)), (torch.isnan(r1), torch.isnan(r0))
     torch.testing.assert_close(r1[~torch.isnan(r0)], r0[~torch.isnan(r0)], rtol=1e-5, atol=1e-5)
 
 
 INF_PLACES = {
-    "+inf GRU input bias (ELU)": lambda m: m.pre_gru[0].bias.data.__setitem__(0, float("inf")),
-    "-inf GRU input bias (ELU)": lambda m: m.pre_gru[0].bias.data.__setitem__(0, -float("inf")),
-    "+inf GRU gate bias": lambda m: m.gru.bias_ih.data.__setitem__(1, float("inf")),
-    "-inf prior std bias (softplus)": lambda m: m.prior_net[-1].bias.data.__setitem__(m.stoch_size, -float("inf")),
+    "+inf GRU input bias (ELU)": lambda m, noise, start: m.pre_gru[0].bias.data.__setitem__(0, float("inf")),
+    "-inf GRU input bias (ELU)": lambda m, noise, start: m.pre_gru[0].bias.data.__setitem__(0, -float("inf")),
+    "+inf GRU gate bias": lambda m, noise, start: m.gru.bias_ih.data.__setitem__(1, float("inf")),
+    "-inf prior std bias (softplus)": lambda m, noise, start: m.prior_net[-1].bias.data.__setitem__(m.stoch_size,
+                                                                                                   -float("inf")),
 }
 
 
@@ -350,13 +358,8 @@ INF_PLACES = {
 @pytest.mark.parametrize("place", list(INF_PLACES))
 def test_c_kernels_treat_an_infinity_as_eager_torch_does(place: str) -> None:
     """Saturated activations (sigmoid, tanh, ELU, softplus of ±inf) are finite where torch's are."""
-    model, B = small_model(), 9
-    start = belief(model, B)
-    actions, noise = c_inputs(model, B, H, True)
-    INF_PLACES[place](model)
-    f = fast.fused_weights(model)
-    r0, _ = fast.imagine_rewards(f, start, actions, noise, kernels=False)
-    r1, _ = fast.imagine_rewards(f, start, actions, noise, kernels=True)
+    r0, r1 = eager_and_c_rewards(INF_PLACES[place])
+    assert torch.isfinite(r0).all(), "torch saturates these: its rewards stay finite"
     torch.testing.assert_close(r1, r0, rtol=1e-5, atol=1e-5, equal_nan=True)
 
 
