@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import ctypes
-import os
 import statistics
 import subprocess
 import sys
@@ -51,12 +50,8 @@ def build(text: bytes, out_dir: Path, i: int, profile: bool) -> ctypes.CDLL:
     src, lib_path = out_dir / f"kernels_{i}.c", out_dir / f"kernels_{i}.so"
     src.write_bytes(text)
     flags = [*ckernels.flags(), *(["-DLATENT_MPC_PROFILE"] if profile else [])]
-    subprocess.run([os.environ.get("CC", "cc"), *flags, "-o", str(lib_path), str(src)], check=True)
-    lib = ctypes.CDLL(str(lib_path))
-    for name, (argtypes, restype) in ckernels.SIGNATURES.items():
-        fn = getattr(lib, name)
-        fn.argtypes, fn.restype = argtypes, restype
-    return lib
+    subprocess.run([ckernels.compiler() or "cc", *flags, "-o", str(lib_path), str(src)], check=True)
+    return ckernels.open_library(lib_path)
 
 
 def profile_counters(lib: ctypes.CDLL) -> ctypes.Array | None:

@@ -96,25 +96,36 @@ def _build(compiler: str) -> Path:
     return target
 
 
+def compiler() -> str | None:
+    """The C compiler the kernels are built with: ``$CC``, else ``cc`` or ``gcc`` on PATH (None: none)."""
+    return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+
+
+def open_library(path: str | Path) -> ctypes.CDLL:
+    """A built kernels library with ``SIGNATURES``' argument and return types set."""
+    lib = ctypes.CDLL(str(path))
+    for name, (argtypes, restype) in SIGNATURES.items():
+        fn = getattr(lib, name)
+        fn.argtypes, fn.restype = argtypes, restype
+    return lib
+
+
 def load() -> ctypes.CDLL | None:
     """The kernels library (built and loaded once per process), or None; see ``why_not``."""
     with _lock:
         if "lib" in _state:
             return _state["lib"]  # type: ignore[return-value]
         lib, reason = None, None
-        compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+        cc = compiler()
         if os.environ.get("LATENT_MPC_KERNELS", "1") == "0":
             reason = "disabled by LATENT_MPC_KERNELS=0"
         elif platform.system() != "Linux" or platform.machine() not in ("x86_64", "aarch64"):
             reason = f"not built on {platform.system()} {platform.machine()}"
-        elif compiler is None:
+        elif cc is None:
             reason = "no C compiler (cc or gcc) on PATH"
         else:
             try:
-                lib = ctypes.CDLL(str(_build(compiler)))
-                for name, (argtypes, restype) in SIGNATURES.items():
-                    fn = getattr(lib, name)
-                    fn.argtypes, fn.restype = argtypes, restype
+                lib = open_library(_build(cc))
             except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError) as e:
                 lib, reason = None, f"build failed: {e}"
         _state["lib"], _state["reason"] = lib, reason
