@@ -143,17 +143,26 @@ def nonnegative_float(text: str) -> float:
     return _number(text, float, lambda v: 0 <= v < math.inf, "a number >= 0")
 
 
+def free_nats_mode(text: str) -> str:
+    """argparse type: ``step`` or ``mean``."""
+    if text not in ("step", "mean"):
+        raise argparse.ArgumentTypeError(f"expected step or mean, got {text!r}")
+    return text
+
+
 # TrainConfig fields a user may set on the command line (one flag per field, same name).
 TRAIN_FLAGS: tuple[tuple[str, Callable[[str], Any], str], ...] = (
     ("batch", positive_int, "sequences per batch (B)"),
     ("length", positive_int, "steps per sequence (L)"),
     ("free_nats", nonnegative_float, "KL below this is not penalized"),
+    ("free_nats_mode", free_nats_mode, "step: clamp each time step's KL (PlaNet's); mean: clamp the batch's mean KL "
+     "(Dreamer v1/v2's)"),
     ("kl_balance", unit_float, "share of the KL gradient that trains the prior (0.5: PlaNet's plain KL)"),
 )
 
 
 def add_train_config_args(p: argparse.ArgumentParser) -> None:
-    """``--batch --length --free-nats --kl-balance``: override the preset's TrainConfig fields."""
+    """``--batch --length --free-nats --free-nats-mode --kl-balance``: override the preset's TrainConfig fields."""
     g = p.add_argument_group("training (default: the preset's)")
     for name, kind, text in TRAIN_FLAGS:
         g.add_argument("--" + name.replace("_", "-"), type=kind, default=None, help=text)

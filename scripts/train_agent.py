@@ -127,11 +127,11 @@ def main(argv: list[str] | None = None) -> int:
         PRESETS,
         BlockSeededBatches,
         NonFiniteLossError,
-        TrainConfig,
         evaluate,
         make_adam,
         observation_stats,
         train,
+        train_config_from_dict,
     )
 
     if args.threads:
@@ -217,7 +217,8 @@ def main(argv: list[str] | None = None) -> int:
                 raise UsageError(f"--preset {args.preset} differs from the run in {out} "
                                  f"({payload['extra'].get('preset')}); resume with the same preset")
             model, model_config, _ = build_model(payload, ckpt)
-            config = _cli.train_config_from_args(args, TrainConfig(**payload["train_config"]), resumed_from=out)
+            saved = train_config_from_dict(payload["train_config"])
+            config = _cli.train_config_from_args(args, saved, resumed_from=out)
             model.to(device)
             adam = make_adam(model, config)
             adam.load_state_dict(payload["optimizer"])

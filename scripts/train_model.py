@@ -168,11 +168,11 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
         PRESETS,
         BlockSeededBatches,
         NonFiniteLossError,
-        TrainConfig,
         evaluate,
         make_adam,
         observation_stats,
         train,
+        train_config_from_dict,
     )
 
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -230,7 +230,7 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
         if missing:
             raise UsageError(f"--data {args.data} lacks episodes {missing[:5]} the run in {out} was trained on")
         model, model_config, _ = build_model(payload, ckpt)
-        config = _cli.train_config_from_args(args, TrainConfig(**payload["train_config"]), resumed_from=out)
+        config = _cli.train_config_from_args(args, train_config_from_dict(payload["train_config"]), resumed_from=out)
         model.to(device)
         optimizer = make_adam(model, config)
         optimizer.load_state_dict(payload["optimizer"])

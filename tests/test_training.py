@@ -75,7 +75,7 @@ def trained(store: EpisodeStore) -> tuple[RSSM, float, list[dict]]:
     records = []
     train(
         model, make_adam(model, CONFIG), BlockSeededBatches(sampler, 0, 100), CONFIG, steps=400,
-        generator=torch.Generator().manual_seed(0), eval_every=200,
+        generator=torch.Generator().manual_seed(0), eval_every=100,
         evaluate_fn=lambda: evaluate(model, val_batches, const, CONFIG), on_metrics=lambda s, r: records.append(r),
     )  # fmt: skip
     return model.eval(), const, records
@@ -83,7 +83,7 @@ def trained(store: EpisodeStore) -> tuple[RSSM, float, list[dict]]:
 
 def test_trained_model_beats_constant_reward_baseline(trained: tuple) -> None:
     model, const, records = trained
-    assert [r["step"] for r in records] == [200, 400]
+    assert [r["step"] for r in records] == [100, 200, 300, 400]
     last = records[-1]
     for key in ("loss", "val_obs_mse", "val_reward_mse", "val_reward_mse_openloop", "val_reward_mse_const"):
         assert math.isfinite(last[key]), key
@@ -91,6 +91,9 @@ def test_trained_model_beats_constant_reward_baseline(trained: tuple) -> None:
     assert last["val_reward_mse"] < 0.5 * last["val_reward_mse_const"], last
     assert last["val_obs_mse"] < 0.5  # normalized units: predicting the mean would score ~1
     assert records[-1]["val_loss"] < records[0]["val_loss"]
+    # The last openloop_horizon (8) rewards predicted open loop from the filtered state, under the true actions:
+    # far better than the training mean over the same held-out windows.
+    assert last["val_reward_mse_openloop"] < 0.5 * last["val_reward_mse_const_openloop"], last
 
 
 def test_observation_stats() -> None:

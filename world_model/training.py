@@ -36,6 +36,7 @@ from torch import Tensor
 from world_model.rssm import RSSM, RSSM_PRESETS, Gaussian, RSSMConfig, kl_divergence
 
 NONFINITE_POLICIES = ("stop", "skip")
+FREE_NATS_MODES = ("step", "mean")
 
 
 @dataclass(frozen=True)
@@ -53,12 +54,16 @@ class TrainConfig:
     grad_clip: float = 1000.0
     """Global gradient-norm clip."""
     free_nats: float = 3.0
-    """The KL term is max(KL, free_nats): below it the posterior is not pulled toward the prior."""
+    """KL below this many nats is not penalized (how it is compared: ``free_nats_mode``)."""
+    free_nats_mode: str = "step"
+    """Where the free nats clamp: ``step`` — each sequence element's KL, mean(max(KL[b, t], f)), PlaNet's
+    ``compute_losses``; ``mean`` — the batch's mean KL, max(mean KL, f), Dreamer v1/v2's form. Per step, the
+    elements above f keep their gradient when the mean is below it; with the mean form nothing moves then."""
     kl_scale: float = 1.0
     """Weight of the (clamped) KL term."""
     kl_balance: float = 0.5
     """Share α of the KL gradient that trains the prior, 1 − α pulls the posterior (DreamerV2's KL
-    balancing); 0.5 is PlaNet's plain KL. The loss's value is the same max(KL, free_nats) for every α."""
+    balancing); 0.5 is PlaNet's plain KL. The loss's value is the same clamped KL for every α."""
     reward_scale: float = 10.0
     """Weight of the reward term (PlaNet's official code uses 10)."""
     openloop_horizon: int = 12
@@ -68,8 +73,8 @@ class TrainConfig:
 
 
 TRAIN_PRESETS: dict[str, TrainConfig] = {
-    "planet": TrainConfig(batch=50, length=50),
-    "cpu": TrainConfig(batch=16, length=32, free_nats=1.0, kl_balance=0.8),
+    "planet": TrainConfig(batch=50, length=50, free_nats_mode="step"),
+    "cpu": TrainConfig(batch=16, length=32, free_nats=1.0, free_nats_mode="mean", kl_balance=0.8),
     "tiny": TrainConfig(batch=8, length=20),
 }
 PRESETS: dict[str, tuple[RSSMConfig, TrainConfig]] = {k: (RSSM_PRESETS[k], TRAIN_PRESETS[k]) for k in TRAIN_PRESETS}
@@ -118,7 +123,7 @@ def elbo(
 
     Observation and reward terms are unit-variance Gaussian negative log likelihoods (0.5 · squared
     error, summed over observation dims, constants dropped); the KL is summed over the stochastic
-    dims, averaged, then clamped from below at ``free_nats``.
+    dims and clamped from below at ``free_nats`` per element or after averaging (``free_nats_mode``).
     """
     x = model.preprocess(obs, generator, dequantize=sample)
     out = model.observe(model.encoder(x), action, embedded=True, sample=sample, generator=generator)
@@ -131,14 +136,32 @@ def elbo(
 
 
 def kl_term(posterior: Gaussian, prior: Gaussian, config: TrainConfig) -> Tensor:
-    """The clamped KL of the loss: its value is PlaNet's max(KL, free nats); its gradient is
-    2α·∇max(KL(sg q ‖ p), f) + 2(1 − α)·∇max(KL(q ‖ sg p), f), α = ``kl_balance`` (DreamerV2's KL
-    balancing, scaled so that α = 0.5 is exactly PlaNet's gradient)."""
-    a, f = config.kl_balance, config.free_nats
-    to_prior = torch.clamp(kl_divergence(detach_gaussian(posterior), prior).mean(), min=f)
-    to_post = torch.clamp(kl_divergence(posterior, detach_gaussian(prior)).mean(), min=f)
-    # Both terms have the value of max(KL, f); subtracting one detached copy keeps the loss's value.
+    """The clamped KL of the loss, from Gaussians ``[B, L, S]`` (or any ``[*B, S]``).
+
+    Its value is ``free_nats_clamp(KL, config)``; its gradient is 2α·∇clamp(KL(sg q ‖ p)) +
+    2(1 − α)·∇clamp(KL(q ‖ sg p)), α = ``kl_balance`` (DreamerV2's KL balancing, scaled so that α = 0.5
+    is exactly the plain KL's gradient)."""
+    a = config.kl_balance
+    to_prior = free_nats_clamp(kl_divergence(detach_gaussian(posterior), prior), config)
+    to_post = free_nats_clamp(kl_divergence(posterior, detach_gaussian(prior)), config)
+    # Both terms have the same value; subtracting one detached copy keeps the loss's value.
     return 2.0 * (a * to_prior + (1.0 - a) * to_post) - to_prior.detach()
+
+
+def free_nats_clamp(kl: Tensor, config: TrainConfig) -> Tensor:
+    """The scalar KL term from per-element KLs ``[*B]``: mean(max(KL, f)) (``step``) or max(mean KL, f)
+    (``mean``), f = ``free_nats``."""
+    f = config.free_nats
+    if config.free_nats_mode == "step":
+        return torch.clamp(kl, min=f).mean()
+    if config.free_nats_mode == "mean":
+        return torch.clamp(kl.mean(), min=f)
+    raise ValueError(f"free_nats_mode must be one of {FREE_NATS_MODES}, got {config.free_nats_mode!r}")
+
+
+def train_config_from_dict(saved: Mapping[str, Any]) -> TrainConfig:
+    """A checkpoint's TrainConfig; checkpoints from before ``free_nats_mode`` existed clamped the mean."""
+    return TrainConfig(**{"free_nats_mode": "mean", **saved})
 
 
 def detach_gaussian(g: Gaussian) -> Gaussian:
@@ -207,13 +230,14 @@ def evaluate(
         pred = model.reward(out.states)
         start = out.states.at(L - H - 1)
         openloop = model.reward(model.imagine(start, action[:, L - H :], sample=False))
-        kl = kl_divergence(out.posterior, out.prior).mean()
+        kl_steps = kl_divergence(out.posterior, out.prior)
+        kl = kl_steps.mean()
         obs_err = (model.decoder(out.states.features()) - x).pow(2)
         reward_nll = 0.5 * (pred - reward).pow(2).mean()
         metrics = {
             "val_loss": 0.5 * obs_err.flatten(2).sum(-1).mean()
             + config.reward_scale * reward_nll
-            + config.kl_scale * torch.clamp(kl, min=config.free_nats),
+            + config.kl_scale * free_nats_clamp(kl_steps, config),
             "val_kl": kl,
             "val_obs_mse": obs_err.mean(),
             "val_reward_mse": (pred - reward).pow(2).mean(),
