@@ -9,9 +9,9 @@ the evaluator must roll it out from environment ``e``'s state (the alignment Pla
 planner got wrong).
 
 Between decisions each optimizer is warm-started by shifting its plan one step (``warm_start``)
-or re-initialized (as PlaNet does). Re-initializing keeps the optimizer's random stream running,
-so successive decisions do not replay the same samples; ``reset()`` between episodes rewinds
-everything to the seeds, so an episode replays exactly.
+or re-initialized (as PlaNet does). Re-initializing keeps the optimizer's random stream running
+(initial populations are drawn from it too), so successive decisions do not replay the same
+samples; ``reset()`` between episodes rewinds everything to the seeds, so an episode replays exactly.
 
 Non-finite returns (a diverged model, an unstable simulation) count as the worst in every
 optimizer. If a decision's whole search saw no finite return for an environment, its optimizer's
@@ -178,9 +178,7 @@ class MPC:
             if self.warm_start and not fallback[e]:
                 opt.shift(1)
             else:
-                stream = opt.generator.get_state()
-                opt.reset()
-                opt.generator.set_state(stream)
+                opt.reinitialize()
         squeeze = (lambda x: x[0]) if self.envs == 1 else (lambda x: x)
         self.last_plan = Plan(
             solution=squeeze(solution),

@@ -228,3 +228,97 @@ def test_beats_random_shooting_at_equal_budget(name: str) -> None:
         theirs.append(-float(f(optimize(rs, f, iterations=1).solution[None])[0]))
     mean_ours, mean_theirs = sum(ours) / 2, sum(theirs) / 2
     assert mean_ours < 0.25 * mean_theirs, f"{name}: squared distance {mean_ours:.3f} vs random {mean_theirs:.3f}"
+
+
+def draws_random_numbers(name: str) -> bool:
+    """Whether the optimizer's first batch depends on its seed."""
+    a = make_optimizer(name, (5, 2), low=LOW, high=HIGH, seed=5, **small(name)).ask()
+    b = make_optimizer(name, (5, 2), low=LOW, high=HIGH, seed=6, **small(name)).ask()
+    return not torch.equal(a, b)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_reinitialized_decisions_draw_fresh_numbers_and_reset_replays(name: str) -> None:
+    """MPC without warm start (PlaNet's): each decision starts a new search from the running stream,
+    so a stochastic optimizer never repeats its first batch; ``reset()`` replays the episode exactly."""
+    from planner.mpc import MPC
+
+    opt = make_optimizer(name, (5, 2), low=LOW, high=HIGH, seed=5, **small(name))
+    mpc = MPC(opt, iterations=2, warm_start=False)
+    f = sphere(torch.full((5, 2), 0.7))
+
+    def episode() -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        firsts: list[torch.Tensor] = []
+        actions = [mpc.act(f, callback=lambda i, c, r, s: firsts.append(c.clone()) if i == 0 else None)
+                   for _ in range(3)]  # fmt: skip
+        return firsts, actions
+
+    firsts, actions = episode()
+    if draws_random_numbers(name):
+        assert not torch.equal(firsts[0], firsts[1]) and not torch.equal(firsts[1], firsts[2]), name
+    else:  # a deterministic search re-initialized on the same problem asks the same again
+        assert torch.equal(firsts[0], firsts[1]), name
+    mpc.reset()
+    again, actions_again = episode()
+    assert all(torch.equal(a, b) for a, b in zip(firsts, again, strict=True))
+    assert all(torch.equal(a, b) for a, b in zip(actions, actions_again, strict=True))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_nan_is_ranked_below_every_finite_return(name: str) -> None:
+    """Told NaN and inf, an optimizer does exactly what it does when told a return below every finite one.
+
+    True of every family, whether it executes a candidate or its mean: poisoned candidates get the
+    weight, rank and fate of the worst (not of 0, not of the mean), so the distribution a mean-executing
+    optimizer moves to is the one it would reach without them.
+    """
+    shape = (5, 2)
+    a = make_optimizer(name, shape, low=LOW, high=HIGH, seed=4, **small(name))
+    b = make_optimizer(name, shape, low=LOW, high=HIGH, seed=4, **small(name))
+    f = sphere(torch.full(shape, 0.7))
+    for _ in range(6):
+        x = a.ask()
+        assert torch.equal(x, b.ask()), f"{name}: the two searches parted"
+        r = f(x)
+        order = torch.argsort(r, descending=True)
+        bad = order[:2] if x.shape[0] > 2 else order[:1]
+        poisoned, worst = r.clone(), r.clone()
+        poisoned[bad[0]], worst[bad[0]] = float("nan"), -1e9
+        poisoned[bad[1:]], worst[bad[1:]] = float("inf"), -1e9
+        a.tell(x, poisoned)
+        b.tell(x, worst)
+        assert torch.equal(a.solution(), b.solution()), f"{name}: NaN was not treated as the worst return"
+        for key, value in a.state.items():  # told returns kept for logging show -inf where b was told -1e9
+            value = torch.where(torch.isneginf(value), -1e9, value) if value.is_floating_point() else value
+            torch.testing.assert_close(value, b.state[key], rtol=0, atol=0, msg=f"{name} state {key!r}")
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_thousands_of_iterations_on_a_converged_sphere_stay_finite(name: str) -> None:
+    """A long policy search: 5000 iterations on a sphere, long after convergence."""
+    opt = make_optimizer(name, (3,), low=LOW, high=HIGH, seed=0, **small(name, population=6, elites=2))
+    f = sphere(torch.full((3,), 0.7))
+    for _ in range(5000):
+        x = opt.ask()
+        assert torch.isfinite(x).all(), name
+        opt.tell(x, f(x))
+    assert torch.isfinite(opt.solution()).all() and math.isfinite(opt.best_return)
+    assert all(torch.isfinite(v).all() for v in opt.state.values() if v.is_floating_point() and v.numel()), name
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_a_batch_with_one_finite_return_does_not_end_the_search(name: str) -> None:
+    """One finite return among NaNs (a model diverging for all but one candidate): the search goes on."""
+    shape = (3,)
+    opt = make_optimizer(name, shape, low=LOW, high=HIGH, seed=1, **small(name))
+    f = sphere(torch.full(shape, 0.1))  # away from the box's center, where the single-point methods start
+    x = opt.ask()
+    r = torch.full((x.shape[0],), float("nan"))
+    r[0] = f(x[:1])[0]
+    opt.tell(x, r)
+    assert opt.best_return == float(r[0]) and torch.equal(opt.best_candidate, x[0])
+    nxt = opt.ask()
+    if nxt.shape[0] > 1 and draws_random_numbers(name):
+        assert not (nxt == nxt[:1]).all(), f"{name}: every candidate is the one finite one (the spread collapsed)"
+    optimize(opt, f, iterations=30)
+    assert opt.best_return > float(r[0]), f"{name}: no progress after a batch with one finite return"

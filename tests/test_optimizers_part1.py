@@ -58,6 +58,17 @@ def test_ga_children_come_from_elites() -> None:
     assert ((children[:, None, :] == parents[None]).any(1)).all()
 
 
+def test_ga_breeds_only_from_finite_parents_while_any_exist() -> None:
+    """Fewer finite returns than elites: the -inf candidates are never parents; the solution is finite."""
+    opt = make_optimizer("ga", (6,), seed=0, population=20, elites=5, mutation=0.0)
+    x = opt.ask()
+    r = torch.full((20,), float("nan"))
+    r[7] = 1.0
+    opt.tell(x, r)
+    assert (opt.ask() == x[7]).all()  # every child of the one finite parent, with no mutation
+    assert torch.equal(opt.solution(), x[7]) and opt.best_return == 1.0
+
+
 # ----------------------------------------------------------------- rank ES
 @pytest.mark.parametrize("n", [1, 2, 7, 10, 100])
 def test_rank_weights_match_the_formula(n: int) -> None:
@@ -195,6 +206,8 @@ def test_icem_population_decays_to_the_floor_and_adds_the_mean_last() -> None:
         elites = opt.state["elites"]
     assert sizes == [max(int(100 / 1.25**i), 20) for i in range(iterations)]
     assert sizes[-1] == 20 and sizes[0] == 100
+    # Far past the float range of decay^i (a long policy search) the floor holds, without overflow.
+    assert opt.population_at(10_000) == 20 and opt.population_at(10**9) == 20
 
 
 def test_icem_shifts_its_elites_and_mean_at_warm_start() -> None:

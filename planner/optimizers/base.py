@@ -18,6 +18,10 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
+#: The smallest step size, in units of the box's half width, that CMA-ES and rank-ES keep: a search
+#: that converges for thousands of iterations stays finite (no 0 · inf, no division by zero).
+SIGMA_MIN = 1e-20
+
 #: Options shared by many optimizers, with the meaning each has everywhere.
 VOCABULARY = {
     "population": "candidates evaluated per iteration (N)",
@@ -79,6 +83,12 @@ class Optimizer:
     def reset(self) -> None:
         """Forget everything: back to the initial distribution or population and the seed's stream."""
         self.generator.manual_seed(self.seed)
+        self.reinitialize()
+
+    def reinitialize(self) -> None:
+        """A new search from the running random stream: the initial distribution, or an initial
+        population drawn afresh. What a controller does between decisions without warm start, so
+        that successive decisions never replay one set of samples (``reset`` rewinds the stream)."""
         self.best_candidate: Tensor | None = None
         self.best_return = -math.inf
         self.evaluations = 0
@@ -209,3 +219,10 @@ class Optimizer:
 
     def _state(self) -> dict[str, Tensor]:
         raise NotImplementedError
+
+
+def top_finite(candidates: Tensor, returns: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """The best ``k`` candidates ``[≤k, *shape]`` and returns, best first, leaving out non-finite returns."""
+    values, index = torch.topk(returns, min(k, returns.shape[0]))
+    keep = torch.isfinite(values)
+    return candidates[index[keep]], values[keep]

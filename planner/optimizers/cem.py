@@ -16,7 +16,9 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from planner.optimizers.base import Optimizer
+from planner.optimizers.base import Optimizer, top_finite
+
+__all__ = ["CEM", "DiagonalGaussian", "top_finite"]
 
 
 class DiagonalGaussian(Optimizer):
@@ -70,6 +72,15 @@ class DiagonalGaussian(Optimizer):
         self.mean = alpha * self.mean + (1 - alpha) * mean
         self.std = torch.maximum(alpha * self.std + (1 - alpha) * std, self.min_std)
 
+    def refit_elites(self, elites: Tensor, mean: Tensor | None = None, std: Tensor | None = None) -> None:
+        """``refit`` to elites ``[k, *shape]``: their ``mean`` and ``std`` (default: the plain mean and
+        population std). With one finite elite where more were asked for, the std stays as it was: a
+        spread of 0 would end the search for the rest of the decision."""
+        if elites.shape[0] == 1 < int(self.options["elites"]):
+            self.refit(elites[0], self.std)
+        else:
+            self.refit(elites.mean(0) if mean is None else mean, elites.std(0, correction=0) if std is None else std)
+
     def _ask(self) -> Tensor:
         return self.sample(self.options["population"])
 
@@ -91,13 +102,6 @@ class DiagonalGaussian(Optimizer):
         return {"mean": self.mean, "std": self.std}
 
 
-def top_finite(candidates: Tensor, returns: Tensor, k: int) -> tuple[Tensor, Tensor]:
-    """The best ``k`` candidates ``[≤k, *shape]`` and returns, best first, leaving out non-finite returns."""
-    values, index = torch.topk(returns, min(k, returns.shape[0]))
-    keep = torch.isfinite(values)
-    return candidates[index[keep]], values[keep]
-
-
 class CEM(DiagonalGaussian):
     """CEM with a diagonal Gaussian: refit to the top ``elites`` each iteration, execute the mean.
 
@@ -106,7 +110,7 @@ class CEM(DiagonalGaussian):
     ``execute`` "mean" ("best": the best candidate told since the last reset/shift).
     The std is the elites' population std (divide by K, as PlaNet's moments do).
     Candidates with non-finite returns are never elites; with no finite return the
-    distribution stays as it was.
+    distribution stays as it was, with one the mean moves to it and the std stays.
     """
 
     name: ClassVar[str] = "cem"
@@ -128,4 +132,4 @@ class CEM(DiagonalGaussian):
     def _tell(self, candidates: Tensor, returns: Tensor) -> None:
         elites, _ = top_finite(candidates, returns, self.options["elites"])
         if elites.shape[0]:
-            self.refit(elites.mean(0), elites.std(0, correction=0))
+            self.refit_elites(elites)

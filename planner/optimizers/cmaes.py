@@ -44,10 +44,10 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from planner.optimizers.base import Optimizer
+from planner.optimizers.base import SIGMA_MIN, Optimizer
 
-#: Floor for σ in normalized units (float32 resolves ~1e-7), so steps (u − m) / σ stay finite.
-SIGMA_MIN = 1e-20
+# SIGMA_MIN floors σ in normalized units (float32 resolves ~1e-7), so steps (u − m) / σ stay finite.
+__all__ = ["CMAES", "SIGMA_MIN"]
 
 
 class CMAES(Optimizer):

@@ -21,7 +21,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from planner.optimizers.base import Optimizer
+from planner.optimizers.base import SIGMA_MIN, Optimizer
 
 
 def rank_weights(n: int) -> Tensor:
@@ -39,7 +39,8 @@ class RankES(Optimizer):
     Defaults: ``population`` 100 (even, for mirrored pairs), ``iterations`` 20, ``sigma`` 0.3
     (initial σ as a fraction of the half width), ``sigma_lr`` 0.2 (c above), ``lr`` 1.0,
     ``execute`` "mean" ("best": the best candidate told since the last reset/shift).
-    Candidates with non-finite returns get weight 0; with none finite nothing moves.
+    Candidates with non-finite returns get weight 0; with none finite nothing moves. σ never falls
+    below ``SIGMA_MIN`` half widths.
     """
 
     name: ClassVar[str] = "es"
@@ -92,7 +93,8 @@ class RankES(Optimizer):
         eps = (candidates - self.mean) / self.sigma
         c = float(self.options["sigma_lr"])
         self.mean = self.clip(self.mean + float(self.options["lr"]) * self.sigma * (w * eps).sum(0))
-        self.sigma = self.sigma * torch.sqrt((1 - c) + c * (w * eps**2).sum(0))
+        sigma = self.sigma * torch.sqrt((1 - c) + c * (w * eps**2).sum(0))
+        self.sigma = torch.maximum(sigma, SIGMA_MIN * self.half_width)
 
     def _solution(self) -> Tensor:
         if self.options["execute"] == "best" and self.best_candidate is not None:

@@ -15,7 +15,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from planner.optimizers.base import Optimizer
+from planner.optimizers.base import Optimizer, top_finite
 
 
 class GeneticAlgorithm(Optimizer):
@@ -24,7 +24,8 @@ class GeneticAlgorithm(Optimizer):
     Defaults: ``population`` 100, ``elites`` 20 (truncation to the top 20%, the book's ρ ≈ 0.2),
     ``iterations`` 20 (2000 evaluations, about one PlaNet iteration pair), ``mutation`` 0.1 (std
     as a fraction of the half width). The first population is uniform in the bounds.
-    ``ask`` gives the pending population until ``tell`` breeds the next one.
+    ``ask`` gives the pending population until ``tell`` breeds the next one. Parents are the top
+    ``elites`` with finite returns (fewer when fewer are finite; any when none is).
     """
 
     name: ClassVar[str] = "ga"
@@ -48,7 +49,9 @@ class GeneticAlgorithm(Optimizer):
     def _tell(self, candidates: Tensor, returns: Tensor) -> None:
         self.population, self.returns = candidates.clone(), returns.clone()
         n, k = self.options["population"], self.options["elites"]
-        parents = candidates[torch.topk(returns, min(k, returns.shape[0])).indices]  # [K, *shape]
+        parents, _ = top_finite(candidates, returns, k)  # [≤K, *shape]: only finite ones while any exist
+        if not parents.shape[0]:
+            parents = candidates[torch.topk(returns, min(k, returns.shape[0])).indices]
         carry = self.best_candidate is not None
         m = n - int(carry)
         pick = torch.randint(parents.shape[0], (2, m), generator=self.generator, device=self.device)

@@ -95,7 +95,10 @@ class ICEM(DiagonalGaussian):
     def population_at(self, iteration: int) -> int:
         """Candidates asked at ``iteration`` (0-based): ``population / decay^i``, at least 2×elites."""
         o = self.options
-        return max(int(o["population"] / float(o["decay"]) ** iteration), 2 * o["elites"])
+        decay, floor = float(o["decay"]), 2 * o["elites"]
+        if iteration * math.log(decay) > math.log(o["population"]):  # below one: decay^i would overflow later
+            return floor
+        return max(int(o["population"] / decay**iteration), floor)
 
     def noise(self, n: int) -> Tensor:
         """Unit-variance noise ``[n, *shape]``: colored along time for ``(H, A)``, white for flat shapes."""
@@ -116,7 +119,7 @@ class ICEM(DiagonalGaussian):
         elites, _ = top_finite(candidates, returns, self.options["elites"])
         if elites.shape[0]:
             self.elites = elites.clone()
-            self.refit(elites.mean(0), elites.std(0, correction=0))
+            self.refit_elites(elites)
 
     def _solution(self) -> Tensor:
         return self.mean if self.best_candidate is None else self.best_candidate

@@ -32,8 +32,9 @@ class MPPI(DiagonalGaussian):
     """MPPI over candidates ``[N, *shape]``; executes the mean.
 
     Defaults are TD-MPC2's planner: ``population`` 512, ``elites`` 64, ``iterations`` 6,
-    ``temperature`` 0.5 (in units of return: TD-MPC2's returns are a few-step value scale, like
-    ours over H steps of rewards in [0, 1]), ``init_std`` 1 (TD-MPC2's max std 2 on [-1, 1] is
+    ``temperature`` 2 (TD-MPC2 weighs by exp(0.5 · (R − max R)), a multiplier: λ = 1 / 0.5 in the
+    textbook form used here; its returns are a few-step value scale, like ours over H steps of
+    rewards in [0, 1]), ``init_std`` 1 (TD-MPC2's max std 2 on [-1, 1] is
     mostly clipped away), ``min_std`` 0.05 (TD-MPC2's), ``alpha`` 0. The std refit is the
     weighted std of the elites about the new mean. ``shift`` moves the mean along time and, as
     TD-MPC2 does, restarts the std at ``init_std``.
@@ -44,7 +45,7 @@ class MPPI(DiagonalGaussian):
         "population": 512,
         "elites": 64,
         "iterations": 6,
-        "temperature": 0.5,
+        "temperature": 2.0,
         "init_std": 1.0,
         "min_std": 0.05,
         "alpha": 0.0,
@@ -64,5 +65,4 @@ class MPPI(DiagonalGaussian):
         w = mppi_weights(values, float(self.options["temperature"]))
         w = w.view(-1, *([1] * len(self.shape)))
         mean = (w * elites).sum(0)
-        std = torch.sqrt((w * (elites - mean) ** 2).sum(0))
-        self.refit(mean, std)
+        self.refit_elites(elites, mean, torch.sqrt((w * (elites - mean) ** 2).sum(0)))
