@@ -190,6 +190,14 @@ class Recorder:
         """The executed plan's predicted reward for this decision, drawn beside the real one (once per
         decision; ``log_imagined`` with the executed plan logs it on heavy decisions)."""
 
+    def log_executed_prediction(self, decision: int, env_step: int, rollout: Callable[[Any], Any], plan: Any) -> None:
+        """Every decision: the executed plan's predicted first reward, from ``rollout(plan[None])`` (an
+        evaluator's rollout method, run only when recording; one candidate, so cheap), unless
+        ``log_imagined`` logged it already for this decision."""
+
+    def log_fallback(self, decision: int, env_step: int) -> None:
+        """Mark a decision where no candidate had a finite return (the previous plan, shifted, was executed)."""
+
     def log_imagined(self, decision: int, env_step: int, rollout: Any, executed: Any = None, plan: Any = None) -> None:
         """Imagined rollouts, heavy decisions only: ``rollout`` is a ``planner.Rollout`` of candidates
         (rewards ``[M, H]``; states as frames for pixel models) with ``executed`` the executed plan's
@@ -406,6 +414,21 @@ class RerunRecorder(Recorder):
         self._predicted = decision
         self._style("imagined/executed_reward", ["predicted"], [(255, 127, 14)])
         self._scalar("imagined/executed_reward", [float(reward)])
+
+    @_charged
+    def log_executed_prediction(self, decision: int, env_step: int, rollout: Callable[[Any], Any], plan: Any) -> None:
+        if self._predicted == decision:
+            return
+        rewards = _np(rollout(plan[None]).rewards).reshape(-1)
+        if rewards.size:
+            self._log_predicted(decision, env_step, float(rewards[0]))
+
+    def log_fallback(self, decision: int, env_step: int) -> None:
+        self._at_decision(decision, env_step)
+        self._style("plan/fallback", ["no finite return"], [(214, 39, 40)])
+        self._scalar("plan/fallback", [1.0])
+        self._log("log", self._rr.TextLog(f"decision {decision}: no candidate had a finite return; executed the "
+                                          "previous plan shifted", level="WARN"))
 
     @_charged
     def log_imagined(self, decision: int, env_step: int, rollout: Any, executed: Any = None, plan: Any = None) -> None:

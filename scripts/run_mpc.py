@@ -151,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         "task": env.task, "optimizer": args.optimizer, "settings": settings, "model": args.model, "seed": args.seed,
         "action_repeat": repeat, "episode_steps": args.episode_steps,
         "returns": [], "mean": None, "stderr": None, "env_steps": 0, "decisions": 0, "ms_per_decision": None,
+        "fallbacks": [],
     }
     plan_ms: list[float] = []
     total = args.episodes * env.max_decisions
@@ -161,15 +162,21 @@ def main(argv: list[str] | None = None) -> int:
             for episode in range(args.episodes):
                 agent.reset()
                 obs = env.reset(seed=args.seed * 10_007 + episode)
-                ret, done = 0.0, False
+                ret, done, fallbacks = 0.0, False, 0
                 while not done:
                     decision, env_step = results["decisions"], results["env_steps"]
                     action = agent(obs, callback=rec.plan_callback(decision, env_step, elites=elites))
                     plan = mpc.last_plan
                     plan_ms.append(plan.time_ms)
                     evaluator = getattr(agent, "evaluator", None)
-                    if rec.heavy(decision) and evaluator is not None and hasattr(evaluator, "rollout"):
-                        rec.log_imagined(decision, env_step, evaluator.rollout, plan=plan.solution)
+                    if evaluator is not None and hasattr(evaluator, "rollout"):
+                        if rec.heavy(decision):
+                            rec.log_imagined(decision, env_step, evaluator.rollout, plan=plan.solution)
+                        if rec.enabled:
+                            rec.log_executed_prediction(decision, env_step, evaluator.rollout, plan.solution)
+                    if plan.fallback is not None and bool(plan.fallback.any()):
+                        fallbacks += 1
+                        rec.log_fallback(decision, env_step)
                     obs, reward, done = env.step(action)
                     ret += reward
                     rec.log_env(decision, env_step, action=action, reward=reward, episode_return=ret,
@@ -178,9 +185,10 @@ def main(argv: list[str] | None = None) -> int:
                     results["env_steps"] += repeat
                     bar.update(1)
                     bar.set_postfix(ep=episode, env_step=results["env_steps"], ret=f"{ret:.1f}",
-                                    plan_ms=f"{plan_ms[-1]:.0f}")
+                                    plan_ms=f"{plan_ms[-1]:.0f}", fallbacks=sum(results["fallbacks"]) + fallbacks)
                 rec.log_eval(results["env_steps"], ret, name="episode_return")
                 results["returns"].append(ret)
+                results["fallbacks"].append(fallbacks)
                 results.update(_cli.episode_summary(results["returns"]), ms_per_decision=float(np.mean(plan_ms)))
                 _cli.atomic_write_json(out / RESULTS, results)
     finally:

@@ -182,9 +182,13 @@ def main(argv: list[str] | None = None) -> int:
             decision = first + t[0]
             t[0] += 1
             action = policy(obs, callback=rec.plan_callback(decision, decision * repeat))
-            if rec.heavy(decision) and policy.evaluator is not None:
-                rec.log_imagined(decision, decision * repeat, policy.evaluator.rollout,
-                                 plan=policy.mpc.last_plan.solution)
+            if policy.evaluator is not None:
+                plan = policy.mpc.last_plan
+                if rec.heavy(decision):
+                    rec.log_imagined(decision, decision * repeat, policy.evaluator.rollout, plan=plan.solution)
+                rec.log_executed_prediction(decision, decision * repeat, policy.evaluator.rollout, plan.solution)
+                if plan.fallback is not None and bool(plan.fallback.any()):
+                    rec.log_fallback(decision, decision * repeat)
             rec.log_env(decision, decision * repeat, action=action, frame=lambda: env.render(64))
             return action
 

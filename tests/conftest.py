@@ -49,7 +49,5 @@ def tiny_model(tiny_dataset: Path) -> Path:
     out = tiny_dataset.parent / "model"
     r = run_script("train_model", "--data", tiny_dataset, "--out", out, "--steps", 30, "--preset", "tiny",
                    "--rerun", "off")
-    if r.returncode != 0 and "unrecognized arguments: --rerun" in r.stderr:  # before train_model logs to rerun
-        r = run_script("train_model", "--data", tiny_dataset, "--out", out, "--steps", 30, "--preset", "tiny")
     assert r.returncode == 0, r.stderr[-2000:]
     return out

@@ -8,7 +8,6 @@ through the recorder's API the way the scripts do; the file is then read back wi
 from __future__ import annotations
 
 import json
-import math
 import signal
 import subprocess
 import sys
@@ -353,4 +352,5 @@ def test_blueprints_build_for_every_layout(tmp_path: Path) -> None:
         rec = R.open_recording("save", tmp_path / layout, f"test-{layout}", layout)
         rec.log_text(json.dumps({"layout": layout}))
         rec.close()
-        assert math.isfinite(rec.path.stat().st_size) and rec.path.stat().st_size > 0
+        found = read(rec.path)  # a complete file that reads back, with the blueprint's text entry in it
+        assert found["/log"]["rows"] == 1, sorted(found)

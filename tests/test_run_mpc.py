@@ -10,7 +10,7 @@ import pytest
 from conftest import one_line_error, run_script
 
 KEYS = {"task", "optimizer", "settings", "model", "seed", "returns", "mean", "stderr", "env_steps", "decisions",
-        "ms_per_decision"}
+        "ms_per_decision", "fallbacks"}
 
 
 def test_sim_end_to_end(tmp_path: Path) -> None:
@@ -22,6 +22,7 @@ def test_sim_end_to_end(tmp_path: Path) -> None:
     assert set(res) >= KEYS
     assert res["task"] == "cartpole-swingup" and res["model"] == "sim" and res["optimizer"] == "cem"
     assert len(res["returns"]) == 3 and res["decisions"] == 3 * 6 and res["env_steps"] == 3 * 48
+    assert res["fallbacks"] == [0, 0, 0]
     m = len(res["returns"])
     mean = sum(res["returns"]) / m
     sd = math.sqrt(sum((x - mean) ** 2 for x in res["returns"]) / (m - 1))
@@ -51,6 +52,43 @@ def test_trained_model_end_to_end(tiny_model: Path, tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads((out / "results.json").read_text())
     assert res["task"] == "cartpole-swingup" and res["decisions"] == 5 and res["stderr"] is None
+
+
+def test_fallback_decisions_are_counted_and_recorded(tiny_model: Path, tmp_path: Path) -> None:
+    """A model whose reward head went NaN: every decision falls back to the shifted previous plan, and
+    results.json, the progress bar and the recording say so; the predicted reward is logged every decision."""
+    import torch
+    from test_recording import read
+
+    broken = tmp_path / "nan-model"
+    broken.mkdir()
+    payload = torch.load(tiny_model / "latest.pt", weights_only=True)
+    for key in payload["model"]:
+        if key.startswith("reward_head."):
+            payload["model"][key] = torch.full_like(payload["model"][key], float("nan"))
+    torch.save(payload, broken / "latest.pt")
+    out = tmp_path / "run"
+    r = run_script("run_mpc", "--model", broken, "--preset", "tiny", "--episodes", 2, "--episode-steps", 40,
+                   "--rerun", "save", "--rerun-every", 2, "--out", out)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "fallbacks=10" in r.stderr  # the progress bar's count (5 decisions per episode)
+    res = json.loads((out / "results.json").read_text())
+    assert res["decisions"] == 10 and res["fallbacks"] == [5, 5]
+    found = read(out / "recording.rrd")
+    assert found["/plan/fallback"]["rows"] == 10
+    assert found["/imagined/executed_reward"]["rows"] == 10  # every decision, not only the heavy ones
+
+
+def test_predicted_reward_is_logged_every_decision(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    r = run_script("run_mpc", "--task", "cartpole-swingup", "--model", "sim", "--preset", "tiny", "--episodes", 1,
+                   "--episode-steps", 96, "--rerun", "save", "--rerun-every", 50, "--out", out)
+    assert r.returncode == 0, r.stderr[-2000:]
+    from test_recording import read
+
+    found = read(out / "recording.rrd")
+    assert found["/env/reward"]["rows"] == 12 and found["/imagined/executed_reward"]["rows"] == 12
+    assert "/plan/fallback" not in found and json.loads((out / "results.json").read_text())["fallbacks"] == [0]
 
 
 @pytest.mark.parametrize(
