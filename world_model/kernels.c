@@ -110,12 +110,64 @@ static inline float softplus_(float x) {
  * K-major, so a micro-kernel reads them as one sequential stream; padded columns are zero. Each dot product
  * is summed in k order; results agree with torch's to ~1e-6.
  */
-typedef float v16 __attribute__((vector_size(64)));
 #define VL 16
+#define MAX_HEAD 8  /* reward head layers */
+#if defined(__AVX512F__)
+typedef float v16 __attribute__((vector_size(64)));
 #define MR 12       /* rows per dense micro-tile: 12 x 2 vectors = 24 accumulators (a block's last: 8 or 4) */
 #define MR_GRU 6    /* rows per GRU micro-tile: 6 x 3 gate vectors (+ n's other part) (last: 4 or 2) */
-#define MAX_HEAD 8  /* reward head layers */
+static inline v16 vzero(void) { return (v16){0}; }
+static inline v16 vadd(v16 a, v16 b) { return a + b; }
+static inline v16 vfma(v16 c, float s, v16 x) { return c + s * x; }  /* contracted to one FMA, as c += s * x */
+static inline v16 vfmav(v16 c, v16 a, v16 b) { return c + a * b; }
+#else
+/* Without AVX-512 a 64-byte GCC vector is lowered through the stack (a GRU-shaped tile ran at 3 GFLOP/s on an
+ * AVX2 Zen 3 core against torch's 87), so 16 lanes are a few native vectors side by side: the same
+ * arithmetic per lane, in the same order. Native registers are fewer and narrower, so the tiles are smaller:
+ * 2 rows keep the GRU tile's 6 x 2 accumulators and its 3 weight vectors in AVX2's 16 registers (2 dense
+ * rows measured 8 % faster there than 4; -DMR=, -DMR_GRU= override them). */
+#if defined(__AVX__)
+#define VPARTS 2
+#else
+#define VPARTS 4 /* SSE / NEON: 16-byte vectors */
+#endif
+typedef float vpart __attribute__((vector_size(64 / VPARTS)));
+typedef struct {
+    vpart p[VPARTS];
+} v16;
+#ifndef MR
+#define MR 2
+#endif
+#ifndef MR_GRU
+#define MR_GRU 2
+#endif
+static inline v16 vzero(void) { return (v16){{{0}}}; }
+static inline v16 vadd(v16 a, v16 b) {
+    for (int i = 0; i < VPARTS; i++) a.p[i] += b.p[i];
+    return a;
+}
+static inline v16 vfma(v16 c, float s, v16 x) {
+    for (int i = 0; i < VPARTS; i++) c.p[i] += s * x.p[i];
+    return c;
+}
+static inline v16 vfmav(v16 c, v16 a, v16 b) {
+    for (int i = 0; i < VPARTS; i++) c.p[i] += a.p[i] * b.p[i];
+    return c;
+}
+/* Part by part: one memcpy of the whole struct went through a stack temporary, whose narrower stores the
+ * wider loads then could not forward from (a ~4x slower GRU). */
+static inline v16 load16(const float *p) {
+    v16 v;
+    for (int i = 0; i < VPARTS; i++) memcpy(&v.p[i], p + i * (VL / VPARTS), sizeof v.p[i]);
+    return v;
+}
 
+static inline void store16(float *p, v16 v) {
+    for (int i = 0; i < VPARTS; i++) memcpy(p + i * (VL / VPARTS), &v.p[i], sizeof v.p[i]);
+}
+#endif
+
+#if defined(__AVX512F__)
 static inline v16 load16(const float *p) {
     v16 v;
     memcpy(&v, p, sizeof v);
@@ -123,6 +175,7 @@ static inline v16 load16(const float *p) {
 }
 
 static inline void store16(float *p, v16 v) { memcpy(p, &v, sizeof v); }
+#endif
 
 /* The epilogues' activations on 16 lanes. With AVX-512, exp is a rounding by the 1.5 * 2^23 trick, a
  * polynomial and scalef (no clamps but the argument's), and 1/d is rcp14 + one Newton step (~1 ulp)
@@ -271,9 +324,11 @@ static inline v16 act16(v16 x, int act) {
 static inline void gru_tile_out(int mr, const v16 *gr, const v16 *gu, const v16 *gh, const float (*gx)[3 * VL],
                                 const float *restrict b, const float *restrict hp, float *restrict ho, int64_t ld) {
     for (int i = 0; i < mr; i++) {
+        float tr[VL], tu[VL], th[VL];
+        store16(tr, gr[i]), store16(tu, gu[i]), store16(th, gh[i]);
         for (int j = 0; j < VL; j++) {
-            float pr = gr[i][j] + b[j], pu = gu[i][j] + b[VL + j];
-            float xn = gx[i][2 * VL + j] + b[2 * VL + j], hh = gh[i][j] + b[3 * VL + j], h = hp[i * ld + j];
+            float pr = tr[j] + b[j], pu = tu[j] + b[VL + j];
+            float xn = gx[i][2 * VL + j] + b[2 * VL + j], hh = th[j] + b[3 * VL + j], h = hp[i * ld + j];
             float r = sigmoid_(pr), u = sigmoid_(pu);
             float n = tanh_(xn + r * hh);
             ho[i * ld + j] = nan_if(nan_in(pr) | nan_in(pu) | nan_in(xn) | nan_in(hh) | nan_in(h), n + u * (h - n));
@@ -344,7 +399,7 @@ static inline __attribute__((always_inline)) void tile_dense_n(const float *rest
                                                                int64_t ldb, int nv, int epi, const float *bias,
                                                                float *restrict out, int64_t ldo, int mr) {
     v16 c0[MR], c1[MR];
-    for (int r = 0; r < mr; r++) c0[r] = c1[r] = (v16){0};
+    for (int r = 0; r < mr; r++) c0[r] = c1[r] = vzero();
     const float *restrict as[2] = {a1, a2};
     const int64_t lds[2] = {ld1, ld2}, Ks[2] = {K1, K2};
     for (int part = 0; part < 2; part++) { /* a1's K1 rows of B, then a2's K2 */
@@ -355,8 +410,8 @@ static inline __attribute__((always_inline)) void tile_dense_n(const float *rest
 #pragma GCC unroll 12
             for (int r = 0; r < mr; r++) {
                 float s = a[r * lds[part] + k];
-                c0[r] += s * x0;
-                if (nv == 2) c1[r] += s * x1;
+                c0[r] = vfma(c0[r], s, x0);
+                if (nv == 2) c1[r] = vfma(c1[r], s, x1);
             }
         }
         b0 += Ks[part] * ldb, b1 += Ks[part] * ldb;
@@ -366,20 +421,24 @@ static inline __attribute__((always_inline)) void tile_dense_n(const float *rest
             store16(out + r * ldo, c0[r]);
             if (nv == 2) store16(out + r * ldo + VL, c1[r]);
         } else {
-            store16(out + r * ldo, act16(c0[r] + load16(bias), epi == EPI_ELU));
-            if (nv == 2) store16(out + r * ldo + VL, act16(c1[r] + load16(bias + VL), epi == EPI_ELU));
+            store16(out + r * ldo, act16(vadd(c0[r], load16(bias)), epi == EPI_ELU));
+            if (nv == 2) store16(out + r * ldo + VL, act16(vadd(c1[r], load16(bias + VL)), epi == EPI_ELU));
         }
     }
 }
 
 /* A row block's last, shorter tile (8 or 4 rows: blocks are multiples of 4 rows). Kept out of line so the
  * 12-row tiles' code stays as it is: inlining every variant measured slower. */
+#if MR > 8
 #define TAIL_CASE(NV, EPI)                                                                        \
     if (nv == NV && epi == EPI) {                                                                 \
         if (mr == 8) tile_dense_n(a1, ld1, K1, a2, ld2, K2, b0, b1, ldb, NV, EPI, bias, out, ldo, 8); \
         else tile_dense_n(a1, ld1, K1, a2, ld2, K2, b0, b1, ldb, NV, EPI, bias, out, ldo, 4);         \
         return;                                                                                   \
     }
+#else /* MR <= 4 divides every block (a multiple of 4 rows): no shorter tiles */
+#define TAIL_CASE(NV, EPI)
+#endif
 static __attribute__((noinline)) void tile_dense_tail(const float *restrict a1, int64_t ld1, int64_t K1,
                                                       const float *restrict a2, int64_t ld2, int64_t K2,
                                                       const float *restrict b0, const float *restrict b1, int64_t ldb,
@@ -409,10 +468,11 @@ static void dense_layer(const float *a1, int64_t ld1, int64_t K1, const float *a
                         const float *W, const float *b, int64_t N, int64_t R, int act, float *out, int64_t ldo) {
     if (N == 1 && K2 == 0 && !act) {
         for (int64_t r = 0; r < R; r++) {
-            v16 sum = {0};
-            for (int64_t k = 0; k < K1; k += VL) sum += load16(a1 + r * ld1 + k) * load16(W + k);
-            float y = b[0];
-            for (int j = 0; j < VL; j++) y += sum[j];
+            v16 sum = vzero();
+            for (int64_t k = 0; k < K1; k += VL) sum = vfmav(sum, load16(a1 + r * ld1 + k), load16(W + k));
+            float lanes[VL], y = b[0];
+            store16(lanes, sum);
+            for (int j = 0; j < VL; j++) y += lanes[j];
             out[r * ldo] = y;
         }
         return;
@@ -445,18 +505,18 @@ static inline __attribute__((always_inline)) void tile_gru_n(const float *restri
                                                              int64_t ld, int mr) {
     v16 cr[MR_GRU], cu[MR_GRU], cn[MR_GRU];
     for (int r = 0; r < mr; r++) {
-        cr[r] = final ? load16(acc[r]) : (v16){0};
-        cu[r] = final ? load16(acc[r] + VL) : (v16){0};
-        cn[r] = (v16){0};
+        cr[r] = final ? load16(acc[r]) : vzero();
+        cu[r] = final ? load16(acc[r] + VL) : vzero();
+        cn[r] = vzero();
     }
     for (int64_t k = 0; k < K; k++) {
         v16 b0 = load16(wb + k * 48), b1 = load16(wb + k * 48 + 16), b2 = load16(wb + k * 48 + 32);
 #pragma GCC unroll 6
         for (int r = 0; r < mr; r++) {
             float s = a[r * lda + k];
-            cr[r] += s * b0;
-            cu[r] += s * b1;
-            cn[r] += s * b2;
+            cr[r] = vfma(cr[r], s, b0);
+            cu[r] = vfma(cu[r], s, b1);
+            cn[r] = vfma(cn[r], s, b2);
         }
     }
     if (final) {
@@ -475,10 +535,14 @@ static __attribute__((noinline)) void tile_gru_tail(const float *restrict a, int
                                                     const float *restrict wb, int final, float acc[][3 * VL],
                                                     const float *restrict b, const float *restrict hp,
                                                     float *restrict ho, int64_t ld, int mr) {
+#if MR_GRU > 4
     if (final && mr == 4) tile_gru_n(a, lda, K, wb, 1, acc, b, hp, ho, ld, 4);
     else if (final) tile_gru_n(a, lda, K, wb, 1, acc, b, hp, ho, ld, 2);
     else if (mr == 4) tile_gru_n(a, lda, K, wb, 0, acc, b, hp, ho, ld, 4);
     else tile_gru_n(a, lda, K, wb, 0, acc, b, hp, ho, ld, 2);
+#else /* MR_GRU <= 2 divides every block: never called */
+    (void)a, (void)lda, (void)K, (void)wb, (void)final, (void)acc, (void)b, (void)hp, (void)ho, (void)ld, (void)mr;
+#endif
 }
 
 static inline __attribute__((always_inline)) void tile_gru(const float *restrict a, int64_t lda, int64_t K,
