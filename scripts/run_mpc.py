@@ -24,22 +24,26 @@ from _cli import ArgumentParser, UsageError, nonnegative_int, positive_int, run_
 
 PRESET_NAMES = ("planet", "cpu", "tiny")
 RESULTS = "results.json"
+#: What only the planner uses: refused with --policy.
+PLANNER_FLAGS = ("--optimizer", "--preset", "--horizon", "--population", "--elites", "--iterations", "--warm-start",
+                 "--noise", "--particles")
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default=None, help="domain-task, e.g. cartpole-swingup (default: the model's task)")
     p.add_argument("--model", required=True, help="'sim' (MuJoCo itself) or a train-model OUT folder")
-    p.add_argument("--optimizer", default="cem", help="a registered optimizer (default cem)")
+    p.add_argument("--optimizer", default=None, help="a registered optimizer (default cem)")
     p.add_argument("--episodes", type=positive_int, default=5, help="episodes to run (default 5)")
-    p.add_argument("--preset", choices=PRESET_NAMES, default="planet", help="planning budget (default planet)")
+    p.add_argument("--preset", choices=PRESET_NAMES, default=None, help="planning budget (default planet)")
     p.add_argument("--horizon", type=positive_int, default=None, help="decisions planned ahead (H)")
     p.add_argument("--population", type=positive_int, default=None, help="candidates per iteration (N)")
     p.add_argument("--elites", type=positive_int, default=None, help="candidates refit to (K)")
     p.add_argument("--iterations", type=positive_int, default=None, help="optimizer iterations per decision (I)")
     p.add_argument("--warm-start", choices=("on", "off"), default=None, help="shift the last plan (default: preset)")
-    p.add_argument("--noise", type=float, default=0.0, help="std of Gaussian noise on executed actions (default 0)")
-    p.add_argument("--particles", type=positive_int, default=1, help="imagined rollouts per candidate (model only)")
+    p.add_argument("--noise", type=float, default=None, help="std of Gaussian noise on executed actions (default 0)")
+    p.add_argument("--particles", type=positive_int, default=None,
+                   help="imagined rollouts per candidate (model only; default 1)")
     p.add_argument("--policy", type=Path, default=None, help="run this policy_search.py policy.pt, no planning")
     p.add_argument("--policy-prior", type=Path, default=None,
                    help="plan, with this policy's rollout among the candidates and the search started there")
@@ -52,13 +56,22 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/mpc-TASK-OPTIMIZER-TIME)")
     _recording.add_rerun_args(p)
     args = p.parse_args(argv)
+    if args.policy is not None:  # a fixed policy acts: nothing of the planner is used, so nothing of it is taken
+        planner_flags = [f for f in PLANNER_FLAGS if getattr(args, f.lstrip("-").replace("-", "_")) is not None]
+        if planner_flags:
+            raise UsageError(f"--policy runs the policy without planning, so {planner_flags[0]} does not apply; "
+                             f"drop {', '.join(planner_flags)}")  # fmt: skip
+    args.optimizer = args.optimizer or "cem"
+    args.preset = args.preset or "planet"
+    args.noise = 0.0 if args.noise is None else args.noise
+    particles_given, args.particles = args.particles is not None, args.particles or 1
     if not (math.isfinite(args.noise) and args.noise >= 0):
         raise UsageError(f"--noise must be a finite number >= 0, got {args.noise}")
     if args.model != "sim" and args.action_repeat is not None:
         raise UsageError("--action-repeat applies to --model sim only; a trained model fixes its repeat")
     if args.model == "sim" and args.task is None:
         raise UsageError("--task is required with --model sim")
-    if args.model == "sim" and args.particles != 1:
+    if args.model == "sim" and particles_given:
         raise UsageError("--particles applies to a trained model only; the simulator is deterministic")
     if args.policy is not None and args.policy_prior is not None:
         raise UsageError("give --policy or --policy-prior, not both")
@@ -133,8 +146,10 @@ def main(argv: list[str] | None = None) -> int:
 
     from world_model.agent import LatentAgent, SimulatorAgent
 
-    agent = (SimulatorAgent(env, mpc, repeat) if model is None
+    # --threads bounds MuJoCo's rollout threads too (default 2 when torch picks its own count).
+    agent = (SimulatorAgent(env, mpc, repeat, nthread=args.threads or 2) if model is None
              else LatentAgent(model, mpc, particles=args.particles, seed=args.seed))
+    rollout_threads = agent.evaluator.nthread if model is None else None
     if args.policy is not None or args.policy_prior is not None:
         from world_model.policy_eval import apply_policy_flags
 
@@ -144,15 +159,20 @@ def main(argv: list[str] | None = None) -> int:
                                             prior_file=args.policy_prior, seed=args.seed)  # fmt: skip
         except ValueError as e:
             raise UsageError(f"{flag}: {e}") from None
-        settings[flag[2:].replace("-", "_")] = str(args.policy or args.policy_prior)
-        args.optimizer = "policy" if args.policy is not None else args.optimizer
+        if args.policy is not None:  # record only what was used: the policy, no planner settings
+            settings = {"policy": str(args.policy)}
+            args.optimizer = "policy"
+        else:
+            settings["policy_prior"] = str(args.policy_prior)
     out = _cli.prepare_out(out, markers=(RESULTS,))  # only now: every input above is checked
     results: dict[str, Any] = {
         "task": env.task, "optimizer": args.optimizer, "settings": settings, "model": args.model, "seed": args.seed,
         "action_repeat": repeat, "episode_steps": args.episode_steps,
         "returns": [], "mean": None, "stderr": None, "env_steps": 0, "decisions": 0, "ms_per_decision": None,
-        "fallbacks": [],
+        "fallbacks": [], "threads": args.threads,
     }
+    if rollout_threads is not None and args.policy is None:
+        results["rollout_threads"] = rollout_threads
     plan_ms: list[float] = []
     total = args.episodes * env.max_decisions
     rec = _recording.recording_from_args(args, out, "run_mpc", layout="mpc")

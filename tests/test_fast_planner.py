@@ -411,22 +411,27 @@ def test_a_reward_head_too_deep_for_the_c_path_runs_eager() -> None:
         fast.imagine_rewards(fast.fused_weights(model), start, actions, None, kernels=True)
 
 
-def test_c_kernels_can_be_turned_off(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_c_kernels_can_be_turned_off(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
     monkeypatch.setenv("LATENT_MPC_KERNELS", "0")
     monkeypatch.setattr(ckernels, "_state", {})
     assert ckernels.load() is None and ckernels.why_not() == "disabled by LATENT_MPC_KERNELS=0"
+    assert capsys.readouterr().err == ""  # off on purpose: silent
     with pytest.raises(RuntimeError, match="C kernels are not available: disabled"):
         fast.imagine_rewards(fast.fused_weights(small_model()), belief(small_model(), 2), torch.zeros(2, H, A), None,
                              kernels=True)  # fmt: skip
 
 
-def test_a_failing_compiler_falls_back_to_eager(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
+def test_a_failing_compiler_falls_back_to_eager(monkeypatch: pytest.MonkeyPatch, tmp_path, capsys) -> None:
     monkeypatch.setenv("CC", "/bin/false")
     monkeypatch.setenv("LATENT_MPC_CACHE", str(tmp_path))  # nothing cached: it must build
     monkeypatch.setattr(ckernels, "_state", {})
     if ckernels.load() is not None:
         pytest.skip("platform without the kernels build")
     assert ckernels.why_not().startswith("build failed: /bin/false failed"), ckernels.why_not()
+    ckernels.load()  # asked again: the answer is cached and said once
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "C kernels are unavailable (build failed: /bin/false failed" in err, err
+    assert ckernels.EAGER_SLOWDOWN in err
     assert list(tmp_path.iterdir()) == []  # no half-written library left behind
     model = small_model()
     start, actions = belief(model, 3), torch.zeros(3, H, A)

@@ -41,7 +41,7 @@ def test_sim_search_saves_a_policy_that_run_mpc_reproduces(tmp_path: Path) -> No
                      "--episodes", 2, "--episode-steps", 48, "--rerun", "off", "--out", tmp_path / "run")
     assert run.returncode == 0, run.stderr[-2000:]
     again = json.loads((tmp_path / "run" / "results.json").read_text())
-    assert again["optimizer"] == "policy" and again["settings"]["policy"] == str(out / "policy.pt")
+    assert again["optimizer"] == "policy" and again["settings"] == {"policy": str(out / "policy.pt")}
     assert again["returns"] == pytest.approx(res["returns"], abs=1e-9)
     # And as a prior for planning.
     prior = run_script("run_mpc", "--task", "cartpole-swingup", "--model", "sim", "--policy-prior",
@@ -49,6 +49,25 @@ def test_sim_search_saves_a_policy_that_run_mpc_reproduces(tmp_path: Path) -> No
                        "off", "--out", tmp_path / "prior")  # fmt: skip
     assert prior.returncode == 0, prior.stderr[-2000:]
     assert json.loads((tmp_path / "prior" / "results.json").read_text())["decisions"] == 3
+
+
+def test_searched_linear_policy_beats_the_zero_policy(tmp_path: Path) -> None:
+    """Quality, not only running: on the same episodes, the searched θ scores above θ = 0 (no action)."""
+    from planner.policies import load_policy, save_policy
+
+    out = tmp_path / "search"
+    r = run_script("policy_search", "--task", "cartpole-swingup", "--model", "sim", "--optimizer", "cem",
+                   "--generations", 6, "--population", 16, "--elites", 4, "--rollouts", 2, "--horizon", 25,
+                   "--episodes", 2, "--episode-steps", 200, "--rerun", "off", "--out", out)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    searched = json.loads((out / "results.json").read_text())["returns"]
+    policy, theta = load_policy(out / "policy.pt")
+    save_policy(tmp_path / "zero.pt", policy, torch.zeros_like(theta))
+    zero = run_script("run_mpc", "--task", "cartpole-swingup", "--model", "sim", "--policy", tmp_path / "zero.pt",
+                      "--episodes", 2, "--episode-steps", 200, "--rerun", "off", "--out", tmp_path / "zero")
+    assert zero.returncode == 0, zero.stderr[-2000:]
+    baseline = json.loads((tmp_path / "zero" / "results.json").read_text())["returns"]
+    assert sum(searched) > sum(baseline) + 5, (searched, baseline)
 
 
 @pytest.fixture
@@ -116,3 +135,9 @@ def test_run_mpc_refuses_bad_policies(tmp_path: Path) -> None:
     r = run_script("run_mpc", "--task", "cartpole-swingup", *base, "--policy", tmp_path / "p.pt", "--policy-prior",
                    tmp_path / "p.pt", "--out", tmp_path / "c")  # fmt: skip
     assert "not both" in one_line_error(r, 2, "run_mpc")
+    for flag in (["--optimizer", "cem"], ["--preset", "cpu"], ["--noise", "0.1"], ["--horizon", "5"]):
+        r = run_script("run_mpc", "--task", "cartpole-swingup", *base, "--policy", tmp_path / "p.pt", *flag,
+                       "--out", tmp_path / "d")  # fmt: skip
+        assert f"--policy runs the policy without planning, so {flag[0]} does not apply" in one_line_error(
+            r, 2, "run_mpc")
+        assert not (tmp_path / "d" / "results.json").exists()

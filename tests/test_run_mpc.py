@@ -36,6 +36,15 @@ def test_sim_end_to_end(tmp_path: Path) -> None:
     assert "already holds a run" in one_line_error(again, 2, "run_mpc")
 
 
+def test_threads_reach_the_simulators_rollouts(tmp_path: Path) -> None:
+    for threads, expected in ((["--threads", "1"], 1), ([], 2)):
+        out = tmp_path / f"run{len(threads)}"
+        r = run_script("run_mpc", "--task", "cartpole-swingup", "--model", "sim", "--preset", "tiny", "--episodes", 1,
+                       "--episode-steps", 16, "--rerun", "off", "--out", out, *threads)
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert json.loads((out / "results.json").read_text())["rollout_threads"] == expected
+
+
 def test_sim_plans_better_than_random(tmp_path: Path) -> None:
     """Planning through the true simulator swings the pole far beyond random actions (~0-20 in 200 steps)."""
     out = tmp_path / "run"

@@ -18,6 +18,7 @@ import os
 import platform
 import shutil
 import subprocess
+import sys
 import tempfile
 import threading
 from pathlib import Path
@@ -32,6 +33,10 @@ _state: dict[str, object] = {}
 
 _P, _I, _F = ctypes.c_void_p, ctypes.c_int64, ctypes.c_float
 
+
+#: How much slower planning is in eager torch than with the kernels (BENCHMARKS.md, "Planner speed": the
+#: AVX-512 Xeons; about the same speed on an AVX2 Zen 3).
+EAGER_SLOWDOWN = "about 1.4-1.7x"
 
 #: Reward head layers the C imagination takes (``MAX_HEAD`` in kernels.c).
 MAX_HEAD = 8
@@ -129,6 +134,11 @@ def load() -> ctypes.CDLL | None:
             except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError) as e:
                 lib, reason = None, f"build failed: {e}"
         _state["lib"], _state["reason"] = lib, reason
+        if lib is None and not reason.startswith("disabled"):
+            # Once per process (load() caches its answer); turning the kernels off on purpose stays silent.
+            print(f"latent-mpc: the planner's C kernels are unavailable ({reason.splitlines()[0][:300]}); planning "
+                  f"runs in eager torch, {EAGER_SLOWDOWN} slower (LATENT_MPC_KERNELS=0 silences this)",
+                  file=sys.stderr)  # fmt: skip
         return lib
 
 
