@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -140,8 +141,10 @@ def plot(path: Path, results: list[dict[str, Any]], curves: list[tuple[str, list
     if curves:
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path)
+    png = io.BytesIO()
+    fig.savefig(png, format="png")
     plt.close(fig)
+    _cli.atomic_write_bytes(path, png.getvalue())  # a kill leaves the old figure or the new, never half of one
 
 
 def main(argv: list[str] | None = None) -> int:
