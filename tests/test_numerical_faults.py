@@ -94,11 +94,13 @@ def test_batched_environments_fall_back_only_where_every_return_is_nonfinite() -
     assert torch.isfinite(actions).all() and actions.abs().max() <= 1
 
 
+@pytest.mark.parametrize("warm_start", [True, False], ids=["warm", "cold"])
 @pytest.mark.parametrize("name", list(OPTIMIZERS))
-def test_every_optimizer_executes_finite_plans_when_returns_are_partly_nonfinite(name: str) -> None:
+def test_every_optimizer_executes_finite_plans_when_returns_are_partly_nonfinite(name: str, warm_start: bool) -> None:
     """NaN for every candidate whose first action leans right, +inf for some others, whole decisions of NaN
-    in between: each executed action is finite and within bounds, and the search still finds finite returns."""
-    mpc = mpc_for(name, warm_start=name not in ("nelder-mead", "hooke-jeeves"))
+    in between: each executed action is finite and within bounds, and the search still finds finite returns.
+    Both ways between decisions: the shifted plan (warm start) and a new search (PlaNet's)."""
+    mpc = mpc_for(name, warm_start=warm_start)
     g = torch.Generator().manual_seed(0)
 
     def flaky(c: torch.Tensor) -> torch.Tensor:

@@ -19,7 +19,11 @@ from planner.optimizers.hooke_jeeves import HookeJeeves
 from planner.optimizers.local import LocalSearch
 from planner.optimizers.nelder_mead import NelderMead
 
-cma = pytest.importorskip("cma")
+try:  # the reference package, a test extra: without it only the comparisons with it are skipped
+    import cma
+except ImportError:
+    cma = None
+needs_cma = pytest.mark.skipif(cma is None, reason="the reference `cma` package is not installed (pip install cma)")
 
 MINE = [CMAES, LocalSearch, HookeJeeves, NelderMead]
 
@@ -78,6 +82,7 @@ def evals_cma(
     return None
 
 
+@needs_cma
 @pytest.mark.parametrize(
     ("f", "d", "low", "high"),
     [(ellipsoid, 10, -2.0, 4.0), (rosenbrock, 5, -3.0, 3.0)],
