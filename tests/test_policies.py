@@ -199,12 +199,15 @@ def _starts(env, m: int, seed: int = 10) -> list:
     return out
 
 
-def test_simulator_return_equals_the_real_episode() -> None:
-    env = _env("cartpole-swingup", episode_steps=160)
+@pytest.mark.parametrize(("name", "repeat"), [("cartpole-swingup", 8), ("reacher-easy", 4)])
+def test_simulator_return_equals_the_real_episode(name: str, repeat: int) -> None:
+    """The policy evaluator's rollout (vectorized observations and rewards) against a real episode: 20 decisions."""
+    env = _env(name, episode_steps=20 * repeat)
+    assert env.action_repeat == repeat
     pol = LinearPolicy(env.obs_shape[0], env.action_low, env.action_high)
     theta = _theta(1, pol.dim, seed=2, scale=1.0)
     start = _starts(env, 1, seed=5)
-    with SimulatorPolicyEvaluator.from_env(env.dm_env, start, pol, 20, 8, discount=1.0, nthread=0) as ev:
+    with SimulatorPolicyEvaluator.from_env(env.dm_env, start, pol, 20, repeat, discount=1.0, nthread=0) as ev:
         predicted = float(ev.evaluate(theta)[0])
         planned = ev.actions(theta)[0, 0]
     obs, total, done, t = env.reset(seed=5), 0.0, False, 0
@@ -213,7 +216,9 @@ def test_simulator_return_equals_the_real_episode() -> None:
         assert np.allclose(action, planned[t].numpy(), atol=1e-6)
         obs, reward, done = env.step(action)
         total, t = total + reward, t + 1
-    assert predicted == pytest.approx(total, abs=1e-6)
+    assert t == 20 and predicted == pytest.approx(total, abs=1e-6)
+    if name == "reacher-easy":
+        assert total > 0  # the episode touched the target at least once: the reward's target was checked
 
 
 @pytest.mark.parametrize(("name", "observations"), [("cartpole-swingup", "auto"), ("reacher-easy", "auto"),
