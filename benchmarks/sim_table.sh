@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # PlaNet's "CEM + true simulator" row at the cpu budget, and iCEM / MPPI at a tenth of CEM's evaluations.
 # Usage: [TASKS="a b"] bash benchmarks/sim_table.sh OUTDIR [optimizer ...]   (default: cem icem mppi, six tasks)
+# Each run's results in OUTDIR/OPT-TASK/results.json, its stderr in OUTDIR/OPT-TASK.log.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:?usage: sim_table.sh OUTDIR [optimizer ...]}
@@ -18,8 +19,8 @@ for opt in "${OPTS[@]}"; do
   for task in "${TASKS[@]}"; do
     dir="$OUT/$opt-$task"
     [ -e "$dir/results.json" ] && [ "$(python -c "import json;print(len(json.load(open('$dir/results.json'))['returns']))")" = 5 ] && continue
-    rm -rf "$dir"
+    rm -rf "$dir"   # a run cut short: its episodes are redone
     python scripts/run_mpc.py --task "$task" --model sim --optimizer "$opt" "${FLAGS[@]}" --episodes 5 \
-      --threads 1 --rerun off --out "$dir" 2>/dev/null | tail -1
+      --threads 1 --rerun off --out "$dir" 2> "$dir.log" | tail -1   # stderr (progress, warnings) kept beside it
   done
 done
