@@ -5,6 +5,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:?usage: sim_table.sh OUTDIR [optimizer ...]}
+mkdir -p "$OUT"
 shift
 
 OPTS=("$@")
