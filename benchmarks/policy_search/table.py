@@ -1,4 +1,5 @@
-"""Markdown table of policy-search runs: table.py PREFIX... (reads PREFIX-OPT/results.json)."""
+"""Markdown table of policy-search runs: table.py PREFIX... (reads PREFIX-OPT/results.json, or PREFIX-OPT.json as
+committed in benchmarks/policy_search/results/: table.py benchmarks/policy_search/results/sim-cartpole-swingup ...)."""
 
 import json
 import os
@@ -11,8 +12,8 @@ print("| task | model | optimizer | dim θ | evaluations | evals to 90% of best 
 print("|---|---|---|---|---|---|---|---|---|")
 for prefix in sys.argv[1:]:
     for opt in OPTIMIZERS:
-        path = f"{prefix}-{opt}/results.json"
-        if not os.path.exists(path):
+        path = next((p for p in (f"{prefix}-{opt}/results.json", f"{prefix}-{opt}.json") if os.path.exists(p)), None)
+        if path is None:
             continue
         with open(path) as f:
             d = json.load(f)
