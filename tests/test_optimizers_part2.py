@@ -7,11 +7,13 @@ target within a small factor of cma's evaluation count.
 
 from __future__ import annotations
 
+import importlib.util
 import math
 
 import numpy as np
 import pytest
 import torch
+from conftest import ROOT
 from torch import Tensor
 
 from planner.optimizers.cmaes import CMAES
@@ -29,19 +31,12 @@ MINE = [CMAES, LocalSearch, HookeJeeves, NelderMead]
 
 
 # ----------------------------------------------------------------------------- problems (minimize f)
-def ellipsoid(x: np.ndarray) -> np.ndarray:
-    """Axis-parallel ellipsoid with condition number 1e4, ``[..., d] -> [...]``."""
-    d = x.shape[-1]
-    return (1e4 ** (np.arange(d) / (d - 1)) * x**2).sum(-1)
-
-
-def rosenbrock(x: np.ndarray) -> np.ndarray:
-    return (100 * (x[..., 1:] - x[..., :-1] ** 2) ** 2 + (1 - x[..., :-1]) ** 2).sum(-1)
-
-
-def negated(f):
-    """The maximization objective ``-f`` on candidates ``[N, d]`` (evaluated in float64)."""
-    return lambda x: torch.as_tensor(-f(x.double().numpy()))
+# The CMA-ES comparison lives in benchmarks/cmaes_vs_cma.py (which writes the committed figures); loaded by
+# path, benchmarks/ being scripts, not a package.
+_spec = importlib.util.spec_from_file_location("cmaes_vs_cma", ROOT / "benchmarks" / "cmaes_vs_cma.py")
+bench = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(bench)
+ellipsoid, rosenbrock, negated, evals_ours = bench.ellipsoid, bench.rosenbrock, bench.negated, bench.evals_ours
 
 
 def bowl(target: float):
@@ -56,57 +51,19 @@ def run(opt, fn, rounds: int) -> None:
 
 
 # ----------------------------------------------------------------------------- CMA-ES vs cma
-def evals_ours(f, d: int, low: float, high: float, sigma0: float, seed: int, target: float, budget: int):
-    opt = CMAES((d,), low=low, high=high, seed=seed, sigma0=sigma0)
-    while opt.evaluations < budget:
-        x = opt.ask()
-        values = f(x.double().numpy())
-        opt.tell(x, torch.as_tensor(-values))
-        if values.min() < target:
-            return opt.evaluations, opt
-    return None, opt
-
-
-def evals_cma(
-    f, d: int, low: float, high: float, sigma0: float, seed: int, target: float, budget: int, popsize: int, active: bool
-):
-    x0 = [(low + high) / 2] * d
-    options = {"popsize": popsize, "seed": seed, "verbose": -9, "bounds": [low, high], "CMA_active": active}
-    es = cma.CMAEvolutionStrategy(x0, sigma0 * (high - low) / 2, options)  # our sigma0 is relative to half-width
-    while es.countevals < budget:
-        xs = es.ask()
-        values = f(np.asarray(xs))
-        es.tell(xs, list(values))
-        if values.min() < target:
-            return es.countevals
-    return None
-
-
 @needs_cma
-@pytest.mark.parametrize(
-    ("f", "d", "low", "high"),
-    [(ellipsoid, 10, -2.0, 4.0), (rosenbrock, 5, -3.0, 3.0)],
-    ids=["ellipsoid-10d", "rosenbrock-5d"],
-)
-def test_cmaes_matches_cma_evaluation_count(f, d, low, high):
+@pytest.mark.parametrize("name", list(bench.PROBLEMS))
+def test_cmaes_matches_cma_evaluation_count(name: str) -> None:
     """Evaluations to reach f < 1e-8, summed over three seeds.
 
     Ours is the tutorial's CMA-ES with positive weights only, so it must be on par with cma run the
     same way (``CMA_active=False``) and within 2× of cma's default (active CMA, negative weights).
-    Box centers (1 and 0) are not the optima (0 and 1); both start from the center.
     """
-    ours, plain, active = [], [], []
-    for seed in (1, 2, 3):
-        n, opt = evals_ours(f, d, low, high, 0.3, seed, 1e-8, 20_000)
-        assert n is not None, f"our CMA-ES did not reach 1e-8 on {f.__name__} (seed {seed})"
-        ours.append(n)
-        for out, is_active in ((plain, False), (active, True)):
-            m = evals_cma(f, d, low, high, 0.3, seed, 1e-8, 20_000, opt.options["population"], is_active)
-            assert m is not None, f"cma (active={is_active}) did not reach 1e-8 on {f.__name__} (seed {seed})"
-            out.append(m)
-    print(f"{f.__name__} {d}-D: ours {ours} vs cma {plain} (CMA_active=False), {active} (default)")
-    assert sum(ours) <= 1.25 * sum(plain), f"{f.__name__}: {ours} evaluations vs non-active cma's {plain}"
-    assert sum(ours) <= 2.0 * sum(active), f"{f.__name__}: {ours} evaluations vs cma's {active}"
+    r = bench.compare(name)
+    for key, values in r.items():
+        assert None not in values, f"{key} did not reach 1e-8 on {name}: {values}"
+    assert sum(r["ours"]) <= 1.25 * sum(r["cma_plain"]), f"{name}: {r}"
+    assert sum(r["ours"]) <= 2.0 * sum(r["cma_active"]), f"{name}: {r}"
 
 
 def test_cmaes_learns_the_ellipsoid_covariance():
