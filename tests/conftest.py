@@ -51,3 +51,13 @@ def tiny_model(tiny_dataset: Path) -> Path:
                    "--rerun", "off")
     assert r.returncode == 0, r.stderr[-2000:]
     return out
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--stress-out", type=Path, default=None,
+                     help="folder where the stress kill loops write their reports as JSON (BENCHMARKS.md's table)")
+
+
+@pytest.fixture
+def stress_out(request: pytest.FixtureRequest) -> Path | None:
+    return request.config.getoption("--stress-out")

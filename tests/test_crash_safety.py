@@ -10,13 +10,15 @@ and agree with each other. Then the resumed run finishes, and its result must be
 uninterrupted run's: nothing lost, nothing counted twice.
 
 The default run does a few signals per script; ``pytest -m stress tests/test_crash_safety.py`` does
-20 SIGKILLs and 5 SIGINTs per script (a few minutes) and prints how many each survived.
+20 SIGKILLs and 5 SIGINTs per script (a few minutes) and prints how many each survived (with
+``--stress-out DIR``, also as DIR/SCRIPT.json: BENCHMARKS.md's kill table).
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import os
 import random
 import signal
 import subprocess
@@ -64,6 +66,18 @@ class Report:
     signals: list[str] = field(default_factory=list)
     counters: list[dict[str, int]] = field(default_factory=list)
     seconds: float = 0.0
+
+    def write(self, folder: Path | None, name: str) -> None:
+        """The report as ``folder/NAME.json`` (atomically), when ``--stress-out`` gave a folder."""
+        if folder is None:
+            return
+        folder.mkdir(parents=True, exist_ok=True)
+        kills, ints = self.signals.count("SIGKILL"), self.signals.count("SIGINT")
+        tmp = folder / f".{name}.json.tmp"
+        tmp.write_text(json.dumps({"script": name, "sigkill": kills, "sigint": ints, "seconds": self.seconds,
+                                   "signals": self.signals, "last": self.counters[-1] if self.counters else {},
+                                   "load_average": os.getloadavg()}, indent=1) + "\n")  # fmt: skip
+        os.replace(tmp, folder / f"{name}.json")
 
     def summary(self, name: str) -> str:
         kills, ints = self.signals.count("SIGKILL"), self.signals.count("SIGINT")
@@ -364,23 +378,26 @@ STRESS_KILLS, STRESS_INTERRUPTS = 20, 5
 
 
 @pytest.mark.stress
-def test_stress_collect_data(tmp_path: Path) -> None:
+def test_stress_collect_data(tmp_path: Path, stress_out: Path | None) -> None:
     report = crash_collect(tmp_path, STRESS_KILLS, STRESS_INTERRUPTS, seed=11, limit_s=600)
+    report.write(stress_out, "collect_data")
     print(report.summary("collect_data"))
     assert len(report.signals) == STRESS_KILLS + STRESS_INTERRUPTS, report.signals
 
 
 @pytest.mark.stress
-def test_stress_train_model(dataset: Path, tmp_path: Path) -> None:
+def test_stress_train_model(dataset: Path, tmp_path: Path, stress_out: Path | None) -> None:
     report = crash_train(dataset, tmp_path, steps=1500, kills=STRESS_KILLS, interrupts=STRESS_INTERRUPTS, seed=12,
                          limit_s=900)
+    report.write(stress_out, "train_model")
     print(report.summary("train_model"))
     assert len(report.signals) == STRESS_KILLS + STRESS_INTERRUPTS, report.signals
 
 
 @pytest.mark.stress
-def test_stress_online_loop(tmp_path: Path) -> None:
+def test_stress_online_loop(tmp_path: Path, stress_out: Path | None) -> None:
     report = crash_agent(tmp_path, env_steps=160 * 50, kills=STRESS_KILLS, interrupts=STRESS_INTERRUPTS, seed=13,
                          limit_s=900)
+    report.write(stress_out, "train_agent")
     print(report.summary("train_agent"))
     assert len(report.signals) == STRESS_KILLS + STRESS_INTERRUPTS, report.signals
