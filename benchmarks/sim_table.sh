@@ -16,12 +16,13 @@ for opt in "${OPTS[@]}"; do
     cem)  FLAGS=(--preset cpu) ;;                                          # N=100, K=10, I=4: 400 evaluations
     icem) FLAGS=(--preset cpu --population 16 --elites 4 --iterations 3) ;; # 16+12+10 = 38 evaluations
     mppi) FLAGS=(--preset cpu --population 10 --elites 10 --iterations 4) ;; # 40 evaluations
+    mppi-t2) FLAGS=(--preset cpu --population 10 --elites 10 --iterations 4 --opt temperature=2) ;; # TD-MPC2's weights
   esac
   for task in "${TASKS[@]}"; do
     dir="$OUT/$opt-$task"
     [ -e "$dir/results.json" ] && [ "$(python -c "import json;print(len(json.load(open('$dir/results.json'))['returns']))")" = 5 ] && continue
     rm -rf "$dir"   # a run cut short: its episodes are redone
-    python scripts/run_mpc.py --task "$task" --model sim --optimizer "$opt" "${FLAGS[@]}" --episodes 5 \
+    python scripts/run_mpc.py --task "$task" --model sim --optimizer "${opt%-t2}" "${FLAGS[@]}" --episodes 5 \
       --threads 1 --rerun off --out "$dir" 2> "$dir.log" | tail -1   # stderr (progress, warnings) kept beside it
   done
 done

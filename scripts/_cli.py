@@ -150,6 +150,24 @@ def free_nats_mode(text: str) -> str:
     return text
 
 
+def key_value(text: str) -> tuple[str, Any]:
+    """argparse type for ``--opt KEY=VALUE``: the value as int, float, bool or string."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    value: Any = raw
+    if raw.lower() in ("true", "false"):
+        value = raw.lower() == "true"
+    else:
+        for cast in (int, float):
+            try:
+                value = cast(raw)
+                break
+            except ValueError:
+                continue
+    return key.replace("-", "_"), value
+
+
 # TrainConfig fields a user may set on the command line (one flag per field, same name).
 TRAIN_FLAGS: tuple[tuple[str, Callable[[str], Any], str], ...] = (
     ("batch", positive_int, "sequences per batch (B)"),

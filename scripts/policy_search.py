@@ -31,22 +31,6 @@ POLICY = "policy.pt"
 DEFAULT_POPULATION = 32
 
 
-def _option(text: str) -> tuple[str, Any]:
-    """argparse type for ``--opt KEY=VALUE``: the value as int, float, bool or string."""
-    key, sep, raw = text.partition("=")
-    if not sep or not key:
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
-    value: Any = raw
-    if raw.lower() in ("true", "false"):
-        value = raw.lower() == "true"
-    else:
-        for cast in (int, float):
-            try:
-                value = cast(raw)
-                break
-            except ValueError:
-                continue
-    return key.replace("-", "_"), value
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -60,7 +44,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--population", type=positive_int, default=None,
                    help=f"θ per generation (default {DEFAULT_POPULATION} where the optimizer has one)")
     p.add_argument("--elites", type=positive_int, default=None, help="θ kept or refit to per generation")
-    p.add_argument("--opt", type=_option, action="append", default=[], metavar="KEY=VALUE",
+    p.add_argument("--opt", type=_cli.key_value, action="append", default=[], metavar="KEY=VALUE",
                    help="any other option of the optimizer (repeatable), e.g. --opt min_std=0.05")
     p.add_argument("--rollouts", type=positive_int, default=4, help="m, start states per Û(θ) (default 4)")
     p.add_argument("--horizon", type=positive_int, default=None, help="T, decisions per rollout (default: an episode)")

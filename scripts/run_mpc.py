@@ -26,7 +26,7 @@ PRESET_NAMES = ("planet", "cpu", "tiny")
 RESULTS = "results.json"
 #: What only the planner uses: refused with --policy.
 PLANNER_FLAGS = ("--optimizer", "--preset", "--horizon", "--population", "--elites", "--iterations", "--warm-start",
-                 "--noise", "--particles")
+                 "--opt", "--noise", "--particles")
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -41,6 +41,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--elites", type=positive_int, default=None, help="candidates refit to (K)")
     p.add_argument("--iterations", type=positive_int, default=None, help="optimizer iterations per decision (I)")
     p.add_argument("--warm-start", choices=("on", "off"), default=None, help="shift the last plan (default: preset)")
+    p.add_argument("--opt", type=_cli.key_value, action="append", default=None, metavar="KEY=VALUE",
+                   help="any other option of the optimizer (repeatable), e.g. --opt temperature=2")
     p.add_argument("--noise", type=float, default=None, help="std of Gaussian noise on executed actions (default 0)")
     p.add_argument("--particles", type=positive_int, default=None,
                    help="imagined rollouts per candidate (model only; default 1)")
@@ -61,7 +63,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         if planner_flags:
             raise UsageError(f"--policy runs the policy without planning, so {planner_flags[0]} does not apply; "
                              f"drop {', '.join(planner_flags)}")  # fmt: skip
-    args.optimizer = args.optimizer or "cem"
+    args.optimizer, args.opt = args.optimizer or "cem", args.opt or []
     args.preset = args.preset or "planet"
     args.noise = 0.0 if args.noise is None else args.noise
     particles_given, args.particles = args.particles is not None, args.particles or 1
@@ -88,6 +90,10 @@ def build_planner(args: argparse.Namespace, action_shape: tuple[int, ...], low: 
         raise UsageError(f"--optimizer: unknown {args.optimizer!r}; choose from: {', '.join(OPTIMIZERS)}")
     preset = PRESETS[args.preset]
     given = {k: getattr(args, k) for k in ("population", "elites", "iterations") if getattr(args, k) is not None}
+    for key, value in args.opt:
+        if key in ("population", "elites", "iterations", "horizon"):
+            raise UsageError(f"--opt {key}: use --{key} instead")
+        given[key] = value
     try:
         options = options_for(args.optimizer, preset, given)
     except ValueError as e:
@@ -98,7 +104,7 @@ def build_planner(args: argparse.Namespace, action_shape: tuple[int, ...], low: 
     try:
         opt = make_optimizer(args.optimizer, shape=shape, low=low, high=high, seed=args.seed, device=args.device,
                              **options)
-    except ValueError as e:
+    except (ValueError, TypeError) as e:
         raise UsageError(str(e)) from None
     mpc = MPC(opt, warm_start=warm, noise_std=args.noise, seed=args.seed)
     settings = {"preset": args.preset, "horizon": horizon, "warm_start": warm, "noise": args.noise,

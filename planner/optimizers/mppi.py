@@ -1,4 +1,4 @@
-"""Model-predictive path integral (MPPI) search, in the form TD-MPC2 plans with.
+"""Model-predictive path integral (MPPI) search, in the form TD-MPC2 plans with (elites, a std refit).
 
 Each iteration samples from N(μ, diag σ²), keeps the top ``elites`` and refits μ and σ to them
 with weights w ∝ exp((R − max R) / temperature): subtracting the maximum keeps every weight in
@@ -31,10 +31,11 @@ def mppi_weights(returns: Tensor, temperature: float) -> Tensor:
 class MPPI(DiagonalGaussian):
     """MPPI over candidates ``[N, *shape]``; executes the mean.
 
-    Defaults are TD-MPC2's planner: ``population`` 512, ``elites`` 64, ``iterations`` 6,
-    ``temperature`` 2 (TD-MPC2 weighs by exp(0.5 · (R − max R)), a multiplier: λ = 1 / 0.5 in the
-    textbook form used here; its returns are a few-step value scale, like ours over H steps of
-    rewards in [0, 1]), ``init_std`` 1 (TD-MPC2's max std 2 on [-1, 1] is
+    Defaults: ``population`` 512, ``elites`` 64, ``iterations`` 6 (TD-MPC2's), ``temperature`` λ = 0.5
+    (ours, not TD-MPC2's: TD-MPC2 multiplies, exp(0.5 · (R − max R)), which is λ = 2 in the textbook
+    form used here; through MuJoCo at a 40-evaluation budget λ = 2 scored lower on five of six tasks
+    (BENCHMARKS.md), so λ = 0.5 stays; ``--opt temperature=2`` gives TD-MPC2's weighting), ``init_std`` 1
+    (TD-MPC2's max std 2 on [-1, 1] is
     mostly clipped away), ``min_std`` 0.05 (TD-MPC2's), ``alpha`` 0. The std refit is the
     weighted std of the elites about the new mean. ``shift`` moves the mean along time and, as
     TD-MPC2 does, restarts the std at ``init_std``.
@@ -45,7 +46,7 @@ class MPPI(DiagonalGaussian):
         "population": 512,
         "elites": 64,
         "iterations": 6,
-        "temperature": 2.0,
+        "temperature": 0.5,
         "init_std": 1.0,
         "min_std": 0.05,
         "alpha": 0.0,
