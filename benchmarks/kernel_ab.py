@@ -17,6 +17,9 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import json
+import os
+import platform
 import statistics
 import subprocess
 import sys
@@ -69,6 +72,7 @@ def main() -> None:
     p.add_argument("--population", type=int, default=1000, help="rows N (default 1000)")
     p.add_argument("--horizon", type=int, default=12, help="steps H (default 12)")
     p.add_argument("--profile", action="store_true", help="cycles per stage (-DLATENT_MPC_PROFILE builds)")
+    p.add_argument("--json", type=Path, default=None, help="also write the figures, the CPU and the flags here")
     args = p.parse_args()
     torch.set_num_threads(1)  # the profile counters are shared by threads; times are per core anyway
     model = pb.planet_model()
@@ -98,10 +102,15 @@ def main() -> None:
                     if counters[i] is not None:
                         stages[i].append([c / (B * H) for c in counters[i]])
     width = max(len(s) for s in args.sources)
+    report: dict = {"command": "python benchmarks/kernel_ab.py " + " ".join(sys.argv[1:]), "cpu": cpu_model(),
+                    "cpu_flags": ckernels.simd_flags(), "cflags": list(ckernels.flags()), "population": B, "horizon": H,
+                    "rounds": args.rounds, "sources": []}  # fmt: skip
     for i, s in enumerate(args.sources):
         diff = (rewards[i] - rewards[0]).abs().max().item()
         print(f"{s:{width}s}  best {min(times[i]):7.2f} ms  median {statistics.median(times[i]):7.2f} ms  "
               f"max |reward - first's| {diff:.2e}")  # fmt: skip
+        report["sources"].append({"source": s, "best_ms": min(times[i]), "median_ms": statistics.median(times[i]),
+                                  "max_reward_diff_to_first": diff})  # fmt: skip
     if args.profile:
         n_stage = 4 + len(f.reward)
         print("TSC cycles per imagined transition, best of the rounds:")
@@ -112,6 +121,23 @@ def main() -> None:
                 continue
             best = [min(r[j] for r in stages[i]) for j in range(n_stage)]
             print(f"{s:{width}s}" + "".join(f"{c:15.0f}" for c in best) + f"{sum(best):15.0f}")
+            report["sources"][i]["tsc_cycles_per_transition"] = dict(zip(STAGES[:n_stage], best, strict=True))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        tmp = args.json.with_name(f".{args.json.name}.tmp")
+        tmp.write_text(json.dumps(report, indent=1) + "\n")
+        os.replace(tmp, args.json)
+
+
+def cpu_model() -> str:
+    """``model name`` of /proc/cpuinfo (lscpu's Model name)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
 
 
 if __name__ == "__main__":

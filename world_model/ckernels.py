@@ -75,6 +75,12 @@ def _cpu_flags() -> str:
     return platform.processor()
 
 
+def simd_flags() -> list[str]:
+    """The CPU's SIMD feature flags that matter to the kernels (AVX2, FMA, the AVX-512 subsets, AMX)."""
+    have = set(_cpu_flags().split(":", 1)[-1].split())
+    return sorted(f for f in have if f in ("avx2", "fma") or f.startswith(("avx512", "amx")))
+
+
 def flags() -> tuple[str, ...]:
     """``FLAGS`` and the extra ones in ``$LATENT_MPC_CFLAGS`` (e.g. ``-mno-avx512f`` builds the portable path)."""
     return FLAGS + tuple(os.environ.get("LATENT_MPC_CFLAGS", "").split())
