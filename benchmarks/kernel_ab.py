@@ -29,10 +29,8 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from world_model import ckernels, fast  # noqa: E402
-from world_model import planner_bench as pb  # noqa: E402
+from world_model import ckernels, fast
+from world_model import planner_bench as pb
 
 STAGES = ("gru_input", "gru", "prior_1", "prior_2+sample") + tuple(f"head_{i}" for i in range(ckernels.MAX_HEAD))
 

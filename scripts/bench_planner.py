@@ -15,7 +15,7 @@ import platform
 import sys
 from pathlib import Path
 
-import _cli
+from world_model import cli as _cli  # first: sets MUJOCO_GL before mujoco is imported
 
 SWEEPS_FULL = {
     "population": [100, 250, 500, 1000, 2000, 4000],

@@ -12,8 +12,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import _cli  # first: sets MUJOCO_GL and puts the project root on sys.path
-from _cli import ArgumentParser, RunError, UsageError, nonnegative_int, positive_int, run_main
+from world_model import cli as _cli  # first: sets MUJOCO_GL before mujoco is imported
+from world_model.cli import ArgumentParser, RunError, UsageError, nonnegative_int, positive_int, run_main
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:

@@ -28,8 +28,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import _cli  # before the project's packages: it puts the project root on the import path
-import _recording
+from world_model import cli as _cli  # first: sets MUJOCO_GL before mujoco is imported
+from world_model import recording as _recording
 
 # torch and the project's packages are imported where they are used, so a mistyped flag is
 # reported at once instead of after torch's import (seconds on a busy machine).

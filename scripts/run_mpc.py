@@ -18,9 +18,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-import _cli  # first: sets MUJOCO_GL and puts the project root on sys.path
-import _recording
-from _cli import ArgumentParser, UsageError, nonnegative_int, positive_int, run_main
+from world_model import cli as _cli  # first: sets MUJOCO_GL before mujoco is imported
+from world_model import recording as _recording
+from world_model.cli import ArgumentParser, UsageError, nonnegative_int, positive_int, run_main
 
 PRESET_NAMES = ("planet", "cpu", "tiny")
 RESULTS = "results.json"

@@ -20,8 +20,8 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-import _cli  # first: puts the project root on sys.path
-from _cli import ArgumentParser, RunError, UsageError, mean_stderr, run_main
+from world_model import cli as _cli  # first: sets MUJOCO_GL before mujoco is imported
+from world_model.cli import ArgumentParser, RunError, UsageError, mean_stderr, run_main
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:

@@ -23,9 +23,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-import _cli  # first: sets MUJOCO_GL and puts the project root on sys.path
-import _recording
-from _cli import ArgumentParser, RunError, StopFlag, UsageError, nonnegative_int, positive_int, run_main
+from world_model import cli as _cli  # first: sets MUJOCO_GL before mujoco is imported
+from world_model import recording as _recording
+from world_model.cli import ArgumentParser, RunError, StopFlag, UsageError, nonnegative_int, positive_int, run_main
 
 CURVE = "curve.csv"
 COLUMNS = ("env_steps", "episodes", "train_return", "eval_return", "loss", "val_reward_mse_openloop", "wall_s")

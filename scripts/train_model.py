@@ -22,9 +22,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-import _cli
-import _recording
-from _cli import (
+from world_model import cli as _cli  # first: sets MUJOCO_GL before mujoco is imported
+from world_model import recording as _recording
+from world_model.cli import (
     ArgumentParser,
     RunError,
     StopFlag,
@@ -327,5 +327,4 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
 
 
 if __name__ == "__main__":
-    assert _cli  # imported first for its side effects: MUJOCO_GL and the project root on sys.path
     run_main(main)

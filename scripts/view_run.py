@@ -18,14 +18,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-import _cli  # noqa: F401  first: puts the project root on sys.path
-from _cli import ArgumentParser, RunError, UsageError, positive_int, run_main
-from _recording import render_screenshot, viewer_binary
-
-MAGIC = b"RRF2"
-FOOTER = b"RRF2FOOT"
-#: Where Vulkan loaders look for drivers (ICD manifests); lavapipe installs ``lvp_icd.*.json``.
-ICD_DIRS = ("/usr/share/vulkan/icd.d", "/etc/vulkan/icd.d", "/usr/local/share/vulkan/icd.d")
+from world_model.cli import ArgumentParser, RunError, UsageError, positive_int, run_main
+from world_model.recording import check_recording, render_screenshot, software_vulkan, viewer_binary
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -39,29 +33,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if not re.fullmatch(r"[1-9]\d{1,4}x[1-9]\d{1,4}", args.size):
         raise UsageError(f"--size must be WIDTHxHEIGHT like 1280x720, got {args.size!r}")
     return args
-
-
-def check_recording(path: Path) -> tuple[Path, bool]:
-    """The .rrd to open (a folder means its recording.rrd) and whether it has a footer; bad input -> UsageError."""
-    if path.is_dir():
-        path = path / "recording.rrd"
-    if not path.is_file():
-        raise UsageError(f"{path}: no such recording file")
-    try:
-        with path.open("rb") as f:
-            head = f.read(4)
-            f.seek(max(0, path.stat().st_size - 64))
-            tail = f.read()
-    except OSError as e:
-        raise UsageError(f"{path}: cannot read ({e.strerror})") from None
-    if head != MAGIC:
-        raise UsageError(f"{path}: not a rerun recording (.rrd files start with {MAGIC.decode()})")
-    return path, FOOTER in tail
-
-
-def software_vulkan() -> bool:
-    """Whether a Vulkan driver is installed (lavapipe or any other ICD) for the headless viewer."""
-    return any(Path(d).is_dir() and any(Path(d).glob("*.json")) for d in ICD_DIRS)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -29,7 +29,6 @@ import pytest
 if __name__ == "__main__":  # run as a script: the same setup conftest.py gives the tests
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -313,7 +312,7 @@ def test_bad_input(c: Case, inputs: dict[str, str]) -> None:
 def test_run_main_reports_an_unusable_mujoco_in_one_line_but_not_bugs(error: str) -> None:
     """`import mujoco` fails on a bad MUJOCO_GL wherever it first happens: one line, exit 1; other errors keep
     their traceback."""
-    code = (f"import sys; sys.path.insert(0, {str(ROOT / 'scripts')!r}); sys.argv[0] = 'x.py'; import _cli\n"
+    code = ("import sys; sys.argv[0] = 'x.py'; from world_model import cli as _cli\n"
             f"def main(argv):\n    raise {error}\n_cli.run_main(main)")
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert run.returncode == 1

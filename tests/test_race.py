@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 import subprocess
@@ -23,13 +24,11 @@ def run(*args: str) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def race_module():  # noqa: ANN201
-    sys.path.insert(0, str(SCRIPT.parent))
-    try:
-        import race
-
-        yield race
-    finally:
-        sys.path.remove(str(SCRIPT.parent))
+    """scripts/race.py as a module (by its path: scripts/ is not a package)."""
+    spec = importlib.util.spec_from_file_location("race", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def test_race_end_to_end(tmp_path: Path) -> None:

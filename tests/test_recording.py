@@ -1,4 +1,4 @@
-"""scripts/_recording.py and scripts/view_run.py: what a run records, read back from the .rrd.
+"""world_model/recording.py and scripts/view_run.py: what a run records, read back from the .rrd.
 
 A synthetic run plans with the real ``planner.optimize`` against a tiny tracking evaluator and logs
 through the recorder's API the way the scripts do; the file is then read back with
@@ -20,13 +20,10 @@ import pytest
 import torch
 from conftest import ROOT, one_line_error, run_script
 
-sys.path.insert(0, str(ROOT / "scripts"))
-
-import _recording as R  # noqa: E402
-from _cli import ArgumentParser, UsageError  # noqa: E402
-
-import planner  # noqa: E402
-from planner.protocols import Rollout  # noqa: E402
+import planner
+from planner.protocols import Rollout
+from world_model import recording as R
+from world_model.cli import ArgumentParser, UsageError
 
 H, A, REPEAT = 6, 2, 4
 ORANGE = (200, 80, 40)
@@ -253,8 +250,8 @@ def test_train_and_race(tmp_path: Path) -> None:
 def test_off_writes_nothing_and_never_imports_rerun(tmp_path: Path) -> None:
     code = f"""
 import sys
-sys.path.insert(0, {str(ROOT / "scripts")!r})
-import _cli, _recording, planner, torch
+from world_model import cli as _cli, recording as _recording
+import planner, torch
 from pathlib import Path
 p = _cli.ArgumentParser(); _recording.add_rerun_args(p)
 args = p.parse_args(["--rerun", "off"])
@@ -290,8 +287,7 @@ def test_cli_options() -> None:
 def test_sigterm_still_leaves_a_complete_file(tmp_path: Path) -> None:
     code = f"""
 import sys, time
-sys.path.insert(0, {str(ROOT / "scripts")!r})
-import _recording
+from world_model import recording as _recording
 from pathlib import Path
 rec = _recording.open_recording("save", Path({str(tmp_path)!r}), "term", "mpc")
 try:
@@ -329,9 +325,7 @@ def test_view_run_refuses_bad_input(tmp_path: Path) -> None:
 
 
 def test_screenshot_shows_the_run(tmp_path: Path) -> None:
-    import view_run
-
-    if not view_run.software_vulkan():
+    if not R.software_vulkan():
         pytest.skip("no Vulkan driver: apt-get install mesa-vulkan-drivers (CI installs it)")
     synthetic_run(tmp_path, decisions=4, iterations=2, every=2, population=12, elites=4)
     png = tmp_path / "shot.png"

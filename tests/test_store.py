@@ -180,7 +180,6 @@ def test_writer_killed_mid_write_leaves_no_visible_file(tmp_path: Path) -> None:
         f"""
         import os, signal, sys
         import numpy as np
-        sys.path.insert(0, {str(ROOT)!r}); sys.path.insert(0, {str(Path(__file__).parent)!r})
         from data import store as s
         from test_store import META, episode
         st = s.EpisodeStore.create_or_open({str(tmp_path)!r}, META)
@@ -195,7 +194,8 @@ def test_writer_killed_mid_write_leaves_no_visible_file(tmp_path: Path) -> None:
         st.append(episode(200, 1))
         """
     )
-    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         cwd=Path(__file__).parent)  # test_store importable from the tests' folder
     assert run.returncode == -signal.SIGKILL, run.stderr
     assert any(p.name.endswith(".tmp") for p in tmp_path.iterdir())  # it really died mid-write
     assert visible(tmp_path) == ["episode-000000-3.npz"]

@@ -34,11 +34,10 @@ class MPPI(DiagonalGaussian):
     Defaults: ``population`` 512, ``elites`` 64, ``iterations`` 6 (TD-MPC2's), ``temperature`` λ = 0.5
     (ours, not TD-MPC2's: TD-MPC2 multiplies, exp(0.5 · (R − max R)), which is λ = 2 in the textbook
     form used here; through MuJoCo at a 40-evaluation budget λ = 2 scored lower on four of the six PlaNet
-    tasks and on their mean (BENCHMARKS.md), so λ = 0.5 stays; ``--opt temperature=2`` gives TD-MPC2's weighting), ``init_std`` 1
-    (TD-MPC2's max std 2 on [-1, 1] is
-    mostly clipped away), ``min_std`` 0.05 (TD-MPC2's), ``alpha`` 0. The std refit is the
-    weighted std of the elites about the new mean. ``shift`` moves the mean along time and, as
-    TD-MPC2 does, restarts the std at ``init_std``.
+    tasks and on their mean (BENCHMARKS.md), so λ = 0.5 stays; ``--opt temperature=2`` gives TD-MPC2's
+    weighting), ``init_std`` 1 (TD-MPC2's max std 2 on [-1, 1] is mostly clipped away), ``min_std``
+    0.05 (TD-MPC2's), ``alpha`` 0. The std refit is the weighted std of the elites about the new mean.
+    ``shift`` moves the mean along time and, as TD-MPC2 does, restarts the std at ``init_std``.
     """
 
     name: ClassVar[str] = "mppi"

@@ -1,8 +1,8 @@
 """What every entry point shares: clear one-line errors, exit codes, atomic files, OUT checks.
 
-Scripts run as ``python scripts/NAME.py``, so this module is importable as ``_cli`` from them.
-Exit codes: 2 for usage errors (bad arguments, bad paths given on the command line), 1 for
-other failures, 130 after Ctrl-C.
+The scripts import it first (``from world_model import cli``): it sets MuJoCo's rendering backend
+before anything imports mujoco. Exit codes: 2 for usage errors (bad arguments, bad paths given on the
+command line), 1 for other failures, 130 after Ctrl-C.
 """
 
 from __future__ import annotations
@@ -27,8 +27,6 @@ if os.environ["MUJOCO_GL"] == "egl":
 # dm-control/absl chatter (e.g. mujoco 4's "settotalmass is deprecated") would break one-line errors.
 os.environ.setdefault("ABSL_MIN_LOG_LEVEL", "2")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-# The project's root (one up from scripts/) so `python scripts/x.py` finds the packages uninstalled.
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 class UsageError(Exception):

@@ -58,7 +58,13 @@ from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
-from _cli import RunError, atomic_write_bytes, positive_float, positive_int
+
+from world_model.cli import RunError, UsageError, atomic_write_bytes, positive_float, positive_int
+
+MAGIC = b"RRF2"
+FOOTER = b"RRF2FOOT"
+#: Where Vulkan loaders look for drivers (ICD manifests); lavapipe installs ``lvp_icd.*.json``.
+ICD_DIRS = ("/usr/share/vulkan/icd.d", "/etc/vulkan/icd.d", "/usr/local/share/vulkan/icd.d")
 
 MODES = ("save", "spawn", "off")
 LAYOUTS = ("mpc", "train", "agent", "race")
@@ -905,3 +911,26 @@ def _entity(name: str) -> str:
     """A name safe as (part of) an entity path: letters, digits, ``_-.`` and ``/`` between parts."""
     parts = [re.sub(r"[^A-Za-z0-9_.\-]+", "_", p).strip("_") or "_" for p in str(name).split("/") if p]
     return "/".join(parts) or "_"
+
+
+def check_recording(path: Path) -> tuple[Path, bool]:
+    """The .rrd to open (a folder means its recording.rrd) and whether it has a footer; bad input -> UsageError."""
+    if path.is_dir():
+        path = path / "recording.rrd"
+    if not path.is_file():
+        raise UsageError(f"{path}: no such recording file")
+    try:
+        with path.open("rb") as f:
+            head = f.read(4)
+            f.seek(max(0, path.stat().st_size - 64))
+            tail = f.read()
+    except OSError as e:
+        raise UsageError(f"{path}: cannot read ({e.strerror})") from None
+    if head != MAGIC:
+        raise UsageError(f"{path}: not a rerun recording (.rrd files start with {MAGIC.decode()})")
+    return path, FOOTER in tail
+
+
+def software_vulkan() -> bool:
+    """Whether a Vulkan driver is installed (lavapipe or any other ICD) for the headless viewer."""
+    return any(Path(d).is_dir() and any(Path(d).glob("*.json")) for d in ICD_DIRS)
