@@ -45,15 +45,13 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from data import atomic
+
 FORMAT_VERSION = 1
 META_FILE = "meta.json"
 LOCK_FILE = ".lock"
 EPISODE_RE = re.compile(r"^episode-(\d{6,})-(\d+)\.npz$")
 OBS_KINDS = {"proprio": "obs", "pixels": "pixels"}
-# mkstemp makes 0600 files; published files get the usual 0666 & ~umask instead.
-_UMASK = os.umask(0o022)
-os.umask(_UMASK)
-_FILE_MODE = 0o666 & ~_UMASK
 # How far an action may lie outside its bounds (float32 rounding) before the file is refused.
 _BOUND_TOL = 1e-5
 
@@ -341,14 +339,6 @@ def _locked(root: Path) -> Iterator[None]:
             fcntl.flock(f.fileno(), fcntl.LOCK_UN)
 
 
-def _fsync_dir(root: Path) -> None:
-    fd = os.open(root, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _read_meta(root: Path) -> DatasetMeta:
     path = root / META_FILE
     try:
@@ -406,7 +396,7 @@ class EpisodeStore:
                 if not (root / META_FILE).exists():
                     if list_episodes(root):
                         raise _fail(root / META_FILE, "missing, but the folder holds episode files")
-                    _atomic_write(root / META_FILE, (json.dumps(meta.to_json(), indent=2) + "\n").encode())
+                    atomic.write_bytes(root / META_FILE, (json.dumps(meta.to_json(), indent=2) + "\n").encode())
         except OSError as e:
             raise _fail(root, f"cannot write to the dataset folder ({e.strerror})") from None
         store = cls.open(root)
@@ -478,14 +468,14 @@ class EpisodeStore:
             with os.fdopen(fd, "wb") as f:
                 np.savez_compressed(f, **arrays)
                 f.flush()
-                os.fchmod(f.fileno(), _FILE_MODE)
+                os.fchmod(f.fileno(), atomic.FILE_MODE)
                 os.fsync(f.fileno())
             with _locked(self.root):
                 entries = self.entries()
                 index = entries[-1].index + 1 if entries else 0
                 path = self.root / f"episode-{index:06d}-{steps}.npz"
                 os.replace(tmp, path)
-            _fsync_dir(self.root)
+            atomic.fsync_dir(self.root)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise
@@ -493,18 +483,3 @@ class EpisodeStore:
 
     def __repr__(self) -> str:
         return f"EpisodeStore({str(self.root)!r}, task={self.meta.task!r}, episodes={self.num_episodes})"
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fchmod(f.fileno(), _FILE_MODE)
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        _fsync_dir(path.parent)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise

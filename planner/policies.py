@@ -12,8 +12,8 @@ with ``mid``/``half`` the middle and half width of the action box, so θ = 0 is 
 ``act(theta [P, dim], obs [P, M, D]) -> [P, M, A]`` evaluates P policies on M observations each
 (policy p sees only row p). Computation runs in the observations' dtype.
 
-A policy file is one ``torch.save``d dict of plain data (``save_policy`` / ``load_policy``; loads
-with ``weights_only=True``): format, kind, obs_dim, action bounds, normalization, hidden width, θ.
+``Policy.to_dict`` / ``make_policy`` turn a policy into plain data and back; the files are written
+and read in ``world_model.policy_files`` (this package writes no files).
 
 ``PriorMixin`` / ``with_prior`` make any optimizer class take a prior candidate (a policy's
 imagined action sequence) into its first batch of every decision.
@@ -21,12 +21,8 @@ imagined action sequence) into its first batch of every decision.
 
 from __future__ import annotations
 
-import io
 import math
-import os
-import tempfile
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any, ClassVar
 
 import torch
@@ -34,12 +30,7 @@ from torch import Tensor
 
 from planner.optimizers.base import Optimizer
 
-FORMAT = "latent-mpc/policy/1"
 KINDS = ("linear", "mlp")
-
-
-class PolicyError(ValueError):
-    """A policy file is missing, unreadable or malformed; the message names the file."""
 
 
 class Policy:
@@ -188,55 +179,6 @@ def make_policy(kind: str, obs_dim: int, low: Any, high: Any, obs_mean: Any = No
     raise ValueError(f"unknown policy kind {kind!r}; choose from: {', '.join(KINDS)}")
 
 
-# ---------------------------------------------------------------------- files
-def save_policy(path: str | os.PathLike[str], policy: Policy, theta: Tensor, extra: dict[str, Any] | None = None
-                ) -> Path:  # fmt: skip
-    """Write ``policy`` with parameters ``theta [dim]`` to ``path`` atomically (temp file + rename)."""
-    theta = torch.as_tensor(theta, dtype=torch.float32).detach().cpu().reshape(-1)
-    if theta.numel() != policy.dim:
-        raise ValueError(f"theta must have {policy.dim} entries for {policy!r}, got {theta.numel()}")
-    payload = {"format": FORMAT, **policy.to_dict(), "theta": theta.clone(), "extra": dict(extra or {})}
-    buf = io.BytesIO()
-    torch.save(payload, buf)
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(buf.getvalue())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
-def load_policy(path: str | os.PathLike[str]) -> tuple[Policy, Tensor]:
-    """The policy and its θ ``[dim]`` saved at ``path``; PolicyError naming the file if it is not a valid one."""
-    path = Path(path)
-    if not path.is_file():
-        raise PolicyError(f"{path}: no policy file there")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # truncated zip, not a torch file, bad pickle: torch raises many kinds
-        first = (str(e).strip().splitlines() or [""])[0][:160]  # torch's messages run to many lines
-        raise PolicyError(f"{path}: unreadable or corrupt policy file ({type(e).__name__}: {first})") from None
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        got = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
-        raise PolicyError(f"{path}: not a policy file (format {got!r}, expected {FORMAT!r})")
-    try:
-        kind = payload["kind"]
-        policy = make_policy(
-            kind, int(payload["obs_dim"]), payload["low"], payload["high"], payload["obs_mean"], payload["obs_std"],
-            hidden=int(payload["hidden"]) if kind == "mlp" else 16,
-        )  # fmt: skip
-        theta = torch.as_tensor(payload["theta"], dtype=torch.float32).reshape(-1)
-    except (KeyError, TypeError, ValueError, RuntimeError) as e:
-        raise PolicyError(f"{path}: malformed policy file ({type(e).__name__}: {e})") from None
-    if theta.numel() != policy.dim or not torch.isfinite(theta).all():
-        raise PolicyError(f"{path}: theta must be {policy.dim} finite numbers for {policy!r}, got {theta.numel()}")
-    return policy, theta
 
 
 # ---------------------------------------------------------------------- prior candidates for MPC

@@ -140,8 +140,9 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     from tqdm import tqdm
 
-    from planner.policies import make_policy, save_policy
+    from planner.policies import make_policy
     from planner.search import optimize
+    from world_model.policy_files import save_policy
 
     torch.set_num_threads(args.threads)
     options = optimizer_options(args)

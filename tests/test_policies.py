@@ -10,15 +10,7 @@ import pytest
 import torch
 
 from planner import make_optimizer, optimize
-from planner.policies import (
-    LinearPolicy,
-    MLPPolicy,
-    PolicyError,
-    load_policy,
-    make_policy,
-    save_policy,
-    with_prior,
-)
+from planner.policies import LinearPolicy, MLPPolicy, make_policy, with_prior
 from world_model.policy_eval import (
     LatentPolicyEvaluator,
     SimulatorPolicyEvaluator,
@@ -27,6 +19,7 @@ from world_model.policy_eval import (
     filter_starts,
     flat_observation,
 )
+from world_model.policy_files import PolicyError, load_policy, save_policy
 from world_model.rssm import RSSM
 from world_model.sim_rewards import StateBatch
 from world_model.toy import LinearQuadratic, PointMass

@@ -32,7 +32,8 @@ def test_sim_search_saves_a_policy_that_run_mpc_reproduces(tmp_path: Path) -> No
     assert [row["best_so_far"] for row in h] == sorted(row["best_so_far"] for row in h)
     assert res["search"]["evaluations"] >= 18 and res["search"]["estimate"] >= h[-1]["best_so_far"] - 1e-4
 
-    from planner.policies import MLPPolicy, load_policy
+    from planner.policies import MLPPolicy
+    from world_model.policy_files import load_policy
 
     policy, theta = load_policy(out / "policy.pt")
     assert isinstance(policy, MLPPolicy) and policy.hidden == 4 and theta.shape == (policy.dim,)
@@ -53,7 +54,7 @@ def test_sim_search_saves_a_policy_that_run_mpc_reproduces(tmp_path: Path) -> No
 
 def test_searched_linear_policy_beats_the_zero_policy(tmp_path: Path) -> None:
     """Quality, not only running: on the same episodes, the searched θ scores above θ = 0 (no action)."""
-    from planner.policies import load_policy, save_policy
+    from world_model.policy_files import load_policy, save_policy
 
     out = tmp_path / "search"
     r = run_script("policy_search", "--task", "cartpole-swingup", "--model", "sim", "--optimizer", "cem",
@@ -126,7 +127,8 @@ def test_run_mpc_refuses_bad_policies(tmp_path: Path) -> None:
     base = ["--model", "sim", "--episodes", 1, "--episode-steps", 16, "--rerun", "off"]
     r = run_script("run_mpc", "--task", "cartpole-swingup", *base, "--policy", junk, "--out", tmp_path / "a")
     assert "--policy: " in one_line_error(r, 2, "run_mpc") and "unreadable" in r.stderr
-    from planner.policies import LinearPolicy, save_policy
+    from planner.policies import LinearPolicy
+    from world_model.policy_files import save_policy
 
     save_policy(tmp_path / "p.pt", LinearPolicy(5, -1.0, 1.0), torch.zeros(6))
     r = run_script("run_mpc", "--task", "reacher-easy", *base, "--policy-prior", tmp_path / "p.pt",

@@ -20,7 +20,6 @@ from __future__ import annotations
 import io
 import os
 import random
-import tempfile
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -28,14 +27,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from data import atomic
 from world_model.rssm import RSSM, RSSMConfig
 from world_model.training import TrainConfig
 
 FORMAT = "latent-mpc/rssm/1"
 CHECKPOINT_NAME = "latest.pt"
-_UMASK = os.umask(0o022)
-os.umask(_UMASK)
-_FILE_MODE = 0o666 & ~_UMASK
 
 
 class CheckpointError(ValueError):
@@ -107,26 +104,6 @@ def restore_rng(state: dict[str, Any], generators: dict[str, torch.Generator] | 
         g.set_state(state["generators"][name])
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Temp file in the same folder, fsync, rename over ``path``, fsync the folder."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fchmod(f.fileno(), _FILE_MODE)  # mkstemp makes 0600; publish with the usual umask
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
-
-
 def save_checkpoint(
     path: str | os.PathLike[str],
     model: RSSM,
@@ -160,7 +137,7 @@ def save_checkpoint(
     }
     buf = io.BytesIO()
     torch.save(payload, buf)
-    _atomic_write(path, buf.getvalue())
+    atomic.write_bytes(path, buf.getvalue())
     return path
 
 

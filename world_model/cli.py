@@ -11,7 +11,6 @@ import argparse
 import atexit
 import contextlib
 import dataclasses
-import json
 import math
 import os
 import sys
@@ -19,6 +18,8 @@ import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
+
+from data import atomic
 
 # dm-control renders on the CPU through Mesa's EGL; choose it before anything imports mujoco.
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -200,30 +201,8 @@ def refuse_changed(flag: str, given: object, saved: object, run: Path) -> None:
         raise UsageError(f"{flag} {given} differs from the run in {run} ({saved}); drop it to resume")
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temp file in the same folder and a rename."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.fchmod(fd, 0o666 & ~umask)  # mkstemp makes 0600; give the file the mode open() would
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    atomic_write_bytes(path, text.encode())
-
-
-def atomic_write_json(path: Path, obj: Any) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+# The one atomic writer (data/atomic.py), under the names the scripts use.
+atomic_write_bytes, atomic_write_text, atomic_write_json = atomic.write_bytes, atomic.write_text, atomic.write_json
 
 
 def prepare_out(out: Path, *, resume: bool = False, markers: tuple[str, ...] = ()) -> Path:

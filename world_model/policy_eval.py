@@ -598,7 +598,7 @@ def apply_policy_flags(agent: Any, mpc: Any, env: Any, model: RSSM | None, *, po
     distribution starts there. ``env`` is the real environment (``obs_shape``, bounds, ``dm_env``).
     Raises ValueError (``PolicyError``) for a bad file or a policy that does not fit the task.
     """
-    from planner.policies import load_policy
+    from world_model.policy_files import load_policy
 
     if policy_file is not None and prior_file is not None:
         raise ValueError("give --policy or --policy-prior, not both")
