@@ -65,15 +65,15 @@ def training_speed(data: Path, preset: str, threads: int, steps: int) -> float:
 
     from data.sampler import SequenceSampler
     from data.store import EpisodeStore
-    from world_model.checkpoint import ModelSpec
+    from world_model.presets import PRESETS
     from world_model.rssm import RSSM
-    from world_model.training import PRESETS, make_adam, observation_stats, train_step
+    from world_model.training import make_adam, observation_stats, train_step
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)
-    model_config, config = PRESETS[preset]
+    model_config, config = PRESETS[preset].model, PRESETS[preset].train
     store = EpisodeStore.open(data)
-    spec = ModelSpec.from_meta(store.meta)
+    spec = store.meta.spec
     model = RSSM.from_config(model_config, spec.obs_kind, spec.obs_shape, spec.action_dim)
     mean, std = observation_stats([store.load(i)["obs"] for i in store.indices()])
     model.set_normalization(torch.from_numpy(mean), torch.from_numpy(std))

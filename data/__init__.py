@@ -1,8 +1,9 @@
 """data — dm-control tasks by name, the episode store and the sequence sampler.
 
 ``make_env("cartpole-swingup")`` with PlaNet's per-task action repeat, proprio vectors or 64×64
-pixels; one compressed ``.npz`` per finished episode plus ``meta.json``, written atomically; a
-seeded sampler of fixed-length chunks ``[B, L, ...]``. Imports nothing of this project's.
+pixels; ``TaskSpec``, the task and observation spec datasets and checkpoints share; one compressed
+``.npz`` per finished episode plus ``meta.json``; ``atomic``, the one atomic file writer; a seeded
+sampler of fixed-length chunks ``[B, L, ...]``. Imports nothing of this project's.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ if TYPE_CHECKING:  # what type checkers and IDEs see
         task_names,
     )
     from .sampler import SequenceSampler
-    from .store import DatasetError, DatasetMeta, EpisodeStore, MetaMismatchError, load_episode
+    from .spec import DatasetMeta, TaskSpec
+    from .store import DatasetError, EpisodeStore, MetaMismatchError, load_episode
 
 # Exports are loaded on first use (PEP 562), so `import data.envs` does not pull in torch
 # (the sampler's) and scripts can check their arguments before the heavy imports.
@@ -43,7 +45,8 @@ _EXPORTS = {
     "task_names": "envs",
     "SequenceSampler": "sampler",
     "DatasetError": "store",
-    "DatasetMeta": "store",
+    "DatasetMeta": "spec",
+    "TaskSpec": "spec",
     "EpisodeStore": "store",
     "MetaMismatchError": "store",
     "load_episode": "store",
@@ -53,6 +56,7 @@ __all__ = [
     "ALIASES",
     "DatasetError",
     "DatasetMeta",
+    "TaskSpec",
     "Env",
     "EpisodeStore",
     "MetaMismatchError",

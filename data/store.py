@@ -39,19 +39,17 @@ import re
 import tempfile
 import zipfile
 from collections.abc import Iterator, Mapping
-from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
 
 from data import atomic
+from data.spec import DatasetMeta
 
-FORMAT_VERSION = 1
 META_FILE = "meta.json"
 LOCK_FILE = ".lock"
 EPISODE_RE = re.compile(r"^episode-(\d{6,})-(\d+)\.npz$")
-OBS_KINDS = {"proprio": "obs", "pixels": "pixels"}
 # How far an action may lie outside its bounds (float32 rounding) before the file is refused.
 _BOUND_TOL = 1e-5
 
@@ -62,106 +60,6 @@ class DatasetError(Exception):
 
 class MetaMismatchError(DatasetError):
     """An existing dataset's meta.json differs from the one a writer asked for."""
-
-
-@dataclass(frozen=True)
-class DatasetMeta:
-    """What every episode in one dataset shares (stored as ``meta.json``)."""
-
-    task: str
-    """Canonical ``domain-task`` name, e.g. ``cartpole-swingup``."""
-    action_repeat: int
-    """Env steps per decision; a decision's reward is summed over them."""
-    obs_kind: str
-    """``"proprio"`` (``obs`` float32 vectors) or ``"pixels"`` (``pixels`` uint8 HWC frames)."""
-    obs_shape: tuple[int, ...]
-    """Shape of one observation: ``(D,)`` or ``(H, W, 3)``."""
-    action_shape: tuple[int, ...]
-    """Shape of one action, ``(A,)`` for the suite."""
-    action_low: tuple[float, ...]
-    """Lower action bounds, flattened (one per action component)."""
-    action_high: tuple[float, ...]
-    """Upper action bounds, flattened."""
-    version: int = FORMAT_VERSION
-    """Format version of the dataset layout."""
-
-    def __post_init__(self) -> None:
-        for name, cast in (("obs_shape", int), ("action_shape", int), ("action_low", float), ("action_high", float)):
-            try:
-                object.__setattr__(self, name, tuple(cast(v) for v in getattr(self, name)))
-            except (TypeError, ValueError):
-                got = getattr(self, name)
-                raise ValueError(f"DatasetMeta.{name} must be a sequence of numbers, got {got!r}") from None
-        if not isinstance(self.task, str) or not self.task:
-            raise ValueError(f"DatasetMeta.task must be a non-empty string, got {self.task!r}")
-        for name in ("action_repeat", "version"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"DatasetMeta.{name} must be a positive integer, got {v!r}")
-        if self.version > FORMAT_VERSION:
-            raise ValueError(f"dataset format version {self.version} is newer than this code's ({FORMAT_VERSION})")
-        if self.obs_kind not in OBS_KINDS:
-            raise ValueError(f"DatasetMeta.obs_kind must be one of {sorted(OBS_KINDS)}, got {self.obs_kind!r}")
-        want = 1 if self.obs_kind == "proprio" else 3
-        if len(self.obs_shape) != want or min(self.obs_shape) < 1 or (want == 3 and self.obs_shape[2] != 3):
-            form = "(D,)" if want == 1 else "(H, W, 3)"
-            raise ValueError(f"DatasetMeta.obs_shape for {self.obs_kind} must be {form}, got {self.obs_shape}")
-        if not self.action_shape or min(self.action_shape) < 1:
-            raise ValueError(f"DatasetMeta.action_shape must be non-empty and positive, got {self.action_shape}")
-        n = int(np.prod(self.action_shape))
-        low, high = np.asarray(self.action_low), np.asarray(self.action_high)
-        if low.shape != (n,) or high.shape != (n,) or not (np.isfinite(low).all() and np.isfinite(high).all()):
-            raise ValueError(f"DatasetMeta.action_low/high must be {n} finite numbers each, got {low}, {high}")
-        if (low > high).any():
-            raise ValueError(f"DatasetMeta.action_low {low} exceeds action_high {high}")
-
-    @property
-    def obs_key(self) -> str:
-        """The array name observations are stored under: ``obs`` or ``pixels``."""
-        return OBS_KINDS[self.obs_kind]
-
-    @property
-    def obs_dtype(self) -> np.dtype:
-        return np.dtype(np.float32 if self.obs_kind == "proprio" else np.uint8)
-
-    def to_json(self) -> dict[str, Any]:
-        """A JSON-ready dict (tuples as lists); ``json.dumps`` it to get text."""
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
-
-    @classmethod
-    def from_json(cls, obj: Mapping[str, Any] | str) -> DatasetMeta:
-        """From ``to_json()``'s dict or its JSON text; ValueError names a missing or unknown field."""
-        if isinstance(obj, str):
-            obj = json.loads(obj)
-        if not isinstance(obj, Mapping):
-            raise ValueError(f"expected a JSON object, got {type(obj).__name__}")
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(obj) - names)
-        missing = sorted(n for n in names - set(obj) if n != "version")
-        if unknown or missing:
-            raise ValueError(f"missing fields {missing} / unknown fields {unknown}")
-        return cls(**obj)
-
-    @classmethod
-    def from_env(cls, env: Any) -> DatasetMeta:
-        """The meta of episodes recorded from a ``data.envs.Env``."""
-        return cls(
-            task=env.task,
-            action_repeat=int(env.action_repeat),
-            obs_kind=env.obs_kind,
-            obs_shape=tuple(env.obs_shape),
-            action_shape=tuple(env.action_shape),
-            action_low=tuple(np.asarray(env.action_low, dtype=np.float32).ravel().tolist()),
-            action_high=tuple(np.asarray(env.action_high, dtype=np.float32).ravel().tolist()),
-        )
-
-    def differences(self, other: DatasetMeta) -> list[str]:
-        """``field mine vs theirs`` for each field that differs."""
-        return [
-            f"{f.name} {getattr(self, f.name)!r} vs {getattr(other, f.name)!r}"
-            for f in fields(self)
-            if getattr(self, f.name) != getattr(other, f.name)
-        ]
 
 
 class EpisodeEntry(NamedTuple):

@@ -1,7 +1,8 @@
-"""Planner budgets by name: PlaNet's, and a smaller one these 2-core CPUs can afford.
+"""A planning budget in the optimizers' shared vocabulary, and the options each optimizer takes from it.
 
-A preset fills the shared option vocabulary; each optimizer takes only the options it uses
-(``options_for``), so one preset serves every registered optimizer.
+A budget fills the shared option vocabulary; each optimizer takes only the options it uses
+(``options_for``), so one budget serves every registered optimizer. The named budgets (PlaNet's, the
+``cpu`` one these 2-core machines afford, ``tiny``) are part of ``world_model.presets``.
 """
 
 from __future__ import annotations
@@ -26,16 +27,6 @@ class PlannerPreset:
     """Optimizer iterations per decision (I)."""
     warm_start: bool
     """Shift the last plan one step as the next decision's start (else start afresh, as PlaNet does)."""
-
-
-PRESETS: dict[str, PlannerPreset] = {
-    # PlaNet (Hafner et al. 2019): 120k imagined transitions per decision.
-    "planet": PlannerPreset(horizon=12, population=1000, elites=100, iterations=10, warm_start=False),
-    # 4.8k transitions per decision; a numpy CEM with the true cartpole simulator scored ~828 here.
-    "cpu": PlannerPreset(horizon=12, population=100, elites=10, iterations=4, warm_start=True),
-    # For smoke tests and CI only.
-    "tiny": PlannerPreset(horizon=6, population=20, elites=4, iterations=2, warm_start=True),
-}
 
 
 _SHARED = ("population", "elites", "iterations")

@@ -21,8 +21,8 @@ from typing import Any
 from world_model import cli as _cli  # first: sets MUJOCO_GL before mujoco is imported
 from world_model import recording as _recording
 from world_model.cli import ArgumentParser, UsageError, nonnegative_int, positive_int, run_main
+from world_model.presets import PRESET_NAMES
 
-PRESET_NAMES = ("planet", "cpu", "tiny")
 RESULTS = "results.json"
 #: What only the planner uses: refused with --policy.
 PLANNER_FLAGS = ("--optimizer", "--preset", "--horizon", "--population", "--elites", "--iterations", "--warm-start",
@@ -84,11 +84,12 @@ def build_planner(args: argparse.Namespace, action_shape: tuple[int, ...], low: 
     """The MPC controller the flags ask for, and every planner setting in force."""
     from planner import OPTIMIZERS, make_optimizer
     from planner.mpc import MPC
-    from planner.presets import PRESETS, options_for
+    from planner.presets import options_for
+    from world_model.presets import PRESETS
 
     if args.optimizer not in OPTIMIZERS:
         raise UsageError(f"--optimizer: unknown {args.optimizer!r}; choose from: {', '.join(OPTIMIZERS)}")
-    preset = PRESETS[args.preset]
+    preset = PRESETS[args.preset].planner
     given = {k: getattr(args, k) for k in ("population", "elites", "iterations") if getattr(args, k) is not None}
     for key, value in args.opt:
         if key in ("population", "elites", "iterations", "horizon"):

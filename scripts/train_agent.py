@@ -26,6 +26,7 @@ from typing import Any
 from world_model import cli as _cli  # first: sets MUJOCO_GL before mujoco is imported
 from world_model import recording as _recording
 from world_model.cli import ArgumentParser, RunError, StopFlag, UsageError, nonnegative_int, positive_int, run_main
+from world_model.presets import PRESET_NAMES
 
 CURVE = "curve.csv"
 COLUMNS = ("env_steps", "episodes", "train_return", "eval_return", "loss", "val_reward_mse_openloop", "wall_s")
@@ -36,7 +37,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--task", required=True, help="domain-task, e.g. cartpole-swingup")
     p.add_argument("--env-steps", required=True, type=positive_int, help="total env steps to reach")
     p.add_argument("--out", required=True, type=Path, help="run folder")
-    p.add_argument("--preset", choices=("cpu", "planet", "tiny"), default="cpu",
+    p.add_argument("--preset", choices=PRESET_NAMES, default="cpu",
                    help="model, batch and planner sizes (default cpu)")
     p.add_argument("--pixels", action="store_true", help="learn from 64x64 frames instead of proprio vectors")
     p.add_argument("--seed-episodes", type=positive_int, default=5, help="random episodes first (S, default 5)")
@@ -106,15 +107,14 @@ def main(argv: list[str] | None = None) -> int:
 
     from data.collect import episode_seeds, random_policy, run_episode
     from data.sampler import SequenceSampler
+    from data.spec import TaskSpec
     from data.store import DatasetError, DatasetMeta, EpisodeStore, MetaMismatchError
     from planner import make_optimizer
     from planner.mpc import MPC
-    from planner.presets import PRESETS as PLAN_PRESETS
     from planner.presets import options_for
     from world_model.agent import LatentAgent
     from world_model.checkpoint import (
         CheckpointError,
-        ModelSpec,
         build_model,
         capture_rng,
         check_spec,
@@ -122,9 +122,9 @@ def main(argv: list[str] | None = None) -> int:
         restore_rng,
         save_checkpoint,
     )
+    from world_model.presets import PRESETS
     from world_model.rssm import RSSM
     from world_model.training import (
-        PRESETS,
         BlockSeededBatches,
         NonFiniteLossError,
         evaluate,
@@ -139,14 +139,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.device == "cuda" and not torch.cuda.is_available():
         raise UsageError("--device cuda: no CUDA device is available here; use --device cpu")
     device = torch.device(args.device)
-    plan_preset = PLAN_PRESETS[args.preset]
+    plan_preset = PRESETS[args.preset].planner
     try:  # before building the environment: a misspelled optimizer is refused at once
         plan_options = options_for(args.optimizer, plan_preset)
     except ValueError as e:
         raise UsageError(f"--optimizer: {e}") from None
     env = _cli.build_env(args.task, seed=args.seed, pixels=args.pixels, episode_steps=args.episode_steps)
     repeat, S, C = env.action_repeat, args.seed_episodes, args.updates_per_episode
-    model_config, config = PRESETS[args.preset]
+    model_config, config = PRESETS[args.preset].model, PRESETS[args.preset].train
     config = _cli.train_config_from_args(args, config)
     if env.max_decisions + 1 < config.length:
         raise UsageError(f"--episode-steps {args.episode_steps} gives {env.max_decisions} decisions per episode; "
@@ -159,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         raise UsageError(f"--out {out}: {e}") from None
     except DatasetError as e:
         raise _cli.dataset_error(e, out / "data", "--out") from None
-    spec = ModelSpec.from_meta(store.meta)
+    spec = store.meta.spec
     ckpt = out / "latest.pt"
 
     def planner_for(index: int, noise: float) -> MPC:
@@ -214,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.resume and ckpt.exists():
             try:
                 payload = read_checkpoint(ckpt)
-                check_spec(ModelSpec(**payload["spec"]), ckpt, spec.task, spec.obs_shape)
+                check_spec(TaskSpec(**payload["spec"]), ckpt, spec.task, spec.obs_shape)
             except (CheckpointError, TypeError, KeyError) as e:
                 raise RunError(f"cannot resume from {ckpt}: {e}") from None
             if payload["extra"].get("preset") != args.preset:

@@ -35,8 +35,8 @@ from world_model.cli import (
     prepare_out,
     run_main,
 )
+from world_model.presets import PRESET_NAMES
 
-PRESET_NAMES = ("cpu", "planet", "tiny")
 METRICS = "metrics.jsonl"
 
 
@@ -154,7 +154,6 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
     from data.sampler import SequenceSampler
     from world_model.checkpoint import (
         CheckpointError,
-        ModelSpec,
         build_model,
         capture_rng,
         check_spec,
@@ -163,9 +162,9 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
         save_checkpoint,
         spec_of,
     )
+    from world_model.presets import PRESETS
     from world_model.rssm import RSSM
     from world_model.training import (
-        PRESETS,
         BlockSeededBatches,
         NonFiniteLossError,
         evaluate,
@@ -180,7 +179,7 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
     device = torch.device(args.device)
     if args.threads:
         torch.set_num_threads(args.threads)  # small recurrent nets on shared cores: 1 often beats contending
-    spec = ModelSpec.from_meta(store.meta)
+    spec = store.meta.spec
     ckpt = out / "latest.pt"
     payload = None
     if args.resume and ckpt.exists():
@@ -197,7 +196,7 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
     if payload is None:
         preset = args.preset or "cpu"
         seed = 0 if args.seed is None else args.seed
-        model_config, config = PRESETS[preset]
+        model_config, config = PRESETS[preset].model, PRESETS[preset].train
         config = _cli.train_config_from_args(args, config)
         train_idx, val_idx = split(store.indices(), args.val_fraction)
         _cli.seed_globals(seed)

@@ -212,8 +212,9 @@ def build_inputs(root: Path) -> dict[str, str]:
     from data.collect import episode_seeds, random_policy, run_episode
     from data.envs import make_env
     from data.store import DatasetMeta, EpisodeStore
-    from world_model.checkpoint import ModelSpec, save_checkpoint
-    from world_model.rssm import RSSM, RSSM_PRESETS
+    from world_model.checkpoint import save_checkpoint
+    from world_model.presets import PRESETS
+    from world_model.rssm import RSSM
 
     def collect(path: Path, task: str, n: int, steps: int, pixels: bool = False) -> EpisodeStore:
         env = make_env(task, episode_steps=steps, pixels=pixels)
@@ -239,10 +240,10 @@ def build_inputs(root: Path) -> dict[str, str]:
     (root / "foreign" / "episode-000003-20.npz").write_text("someone's notes, named like an episode\n")
     assert np.isfinite(store.load(0)["obs"]).all()
 
-    spec = ModelSpec.from_meta(store.meta)
-    model = RSSM.from_config(RSSM_PRESETS["tiny"], spec.obs_kind, spec.obs_shape, spec.action_dim)
+    spec = store.meta.spec
+    model = RSSM.from_config(PRESETS["tiny"].model, spec.obs_kind, spec.obs_shape, spec.action_dim)
     (root / "model").mkdir()
-    save_checkpoint(root / "model", model, RSSM_PRESETS["tiny"], spec, extra={"preset": "tiny", "seed": 0})
+    save_checkpoint(root / "model", model, PRESETS["tiny"].model, spec, extra={"preset": "tiny", "seed": 0})
     shutil.copytree(root / "model", root / "trunc_model")
     ckpt = root / "trunc_model" / "latest.pt"
     ckpt.write_bytes(ckpt.read_bytes()[: ckpt.stat().st_size // 2])

@@ -125,10 +125,11 @@ def test_every_optimizer_executes_finite_plans_when_returns_are_partly_nonfinite
 def test_latent_agent_with_a_diverged_model_acts_finitely() -> None:
     """A model whose reward head went NaN (as after a diverged update): the agent still returns finite actions."""
     from world_model.agent import LatentAgent
-    from world_model.rssm import RSSM, RSSM_PRESETS
+    from world_model.presets import PRESETS
+    from world_model.rssm import RSSM
 
     torch.manual_seed(0)
-    model = RSSM.from_config(RSSM_PRESETS["tiny"], "proprio", (5,), 1).eval()
+    model = RSSM.from_config(PRESETS["tiny"].model, "proprio", (5,), 1).eval()
     with torch.no_grad():
         for p in model.reward_head.parameters():
             p.fill_(float("nan"))

@@ -75,11 +75,12 @@ def test_searched_linear_policy_beats_the_zero_policy(tmp_path: Path) -> None:
 def random_model(tiny_dataset: Path, tmp_path: Path) -> Path:
     """An untrained tiny RSSM checkpoint for ``tiny_dataset`` (naming it as its data), in train-model's format."""
     from data.store import EpisodeStore
-    from world_model.checkpoint import ModelSpec, save_checkpoint
-    from world_model.rssm import RSSM, RSSM_PRESETS
+    from world_model.checkpoint import save_checkpoint
+    from world_model.presets import PRESETS
+    from world_model.rssm import RSSM
 
-    spec = ModelSpec.from_meta(EpisodeStore.open(tiny_dataset).meta)
-    config = RSSM_PRESETS["tiny"]
+    spec = EpisodeStore.open(tiny_dataset).meta.spec
+    config = PRESETS["tiny"].model
     torch.manual_seed(0)
     model = RSSM.from_config(config, spec.obs_kind, spec.obs_shape, spec.action_dim)
     out = tmp_path / "model"

@@ -15,7 +15,7 @@ from data.collect import episode_seeds, random_policy, run_episode
 from data.envs import make_env
 from data.sampler import SequenceSampler
 from data.store import DatasetMeta, EpisodeStore
-from world_model.checkpoint import CheckpointError, ModelSpec, load_model, read_checkpoint, save_checkpoint
+from world_model.checkpoint import CheckpointError, load_model, read_checkpoint, save_checkpoint
 from world_model.evaluators import LatentEvaluator
 from world_model.rssm import RSSM, RSSMConfig
 from world_model.training import (
@@ -58,7 +58,7 @@ def store(tmp_path_factory: pytest.TempPathFactory) -> EpisodeStore:
 
 def build(store: EpisodeStore, seed: int = 0) -> tuple[RSSM, float]:
     torch.manual_seed(seed)
-    spec = ModelSpec.from_meta(store.meta)
+    spec = store.meta.spec
     model = RSSM.from_config(MODEL, spec.obs_kind, spec.obs_shape, spec.action_dim)
     episodes = [store.load(i) for i in store.indices()[:-1]]
     mean, std = observation_stats([ep["obs"] for ep in episodes])
@@ -135,7 +135,7 @@ def test_nonfinite_loss_stops_or_skips(store: EpisodeStore) -> None:
 
 def test_checkpoint_round_trip_and_refusals(trained: tuple, store: EpisodeStore, tmp_path: Path) -> None:
     model, _, _ = trained
-    spec = ModelSpec.from_meta(store.meta)
+    spec = store.meta.spec
     path = save_checkpoint(tmp_path, model, MODEL, spec, step=400, train_config=CONFIG)
     assert path == tmp_path / "latest.pt" and not list(tmp_path.glob(".*tmp"))
     loaded, loaded_spec = load_model(tmp_path, expect_task="cartpole-swingup", expect_obs_shape=spec.obs_shape)
@@ -186,7 +186,7 @@ def test_pixel_elbo_trains_on_rendered_frames(tmp_path: Path) -> None:
     env = make_env("cartpole-swingup", pixels=True, episode_steps=96)  # 12 decisions, 13 frames
     store = EpisodeStore.create_or_open(tmp_path / "pixels", DatasetMeta.from_env(env))
     store.append(run_episode(env, random_policy(env, 0), seed=0))
-    spec = ModelSpec.from_meta(store.meta)
+    spec = store.meta.spec
     torch.manual_seed(0)
     model = RSSM.from_config(RSSMConfig(deter=16, stoch=4, hidden=16, layers=1, depth=4), spec.obs_kind,
                              spec.obs_shape, spec.action_dim)  # fmt: skip

@@ -8,7 +8,7 @@ loads with ``weights_only=True``::
     model         the RSSM's state dict (includes the proprio normalization buffers obs_mean/obs_std)
     model_config  RSSMConfig as a dict
     train_config  TrainConfig as a dict
-    spec          ModelSpec as a dict: task, action repeat, observation and action spec
+    spec          TaskSpec as a dict: task, action repeat, observation and action spec
     normalization {"mean": [...], "std": [...]} (a readable copy of the buffers; None for pixels)
     optimizer     Adam's state dict (training only)
     rng           torch / numpy / python global states and named torch.Generator states
@@ -20,7 +20,7 @@ from __future__ import annotations
 import io
 import os
 import random
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from data import atomic
+from data.spec import TaskSpec
 from world_model.rssm import RSSM, RSSMConfig
 from world_model.training import TrainConfig
 
@@ -37,42 +38,6 @@ CHECKPOINT_NAME = "latest.pt"
 
 class CheckpointError(ValueError):
     """A checkpoint is missing, unreadable, or does not fit what it is loaded for; the message names the file."""
-
-
-@dataclass(frozen=True)
-class ModelSpec:
-    """What a model was trained on: the task and its observation and action spec."""
-
-    task: str
-    """``domain-task`` name."""
-    action_repeat: int
-    """Env steps per decision."""
-    obs_kind: str
-    """``proprio`` or ``pixels``."""
-    obs_shape: tuple[int, ...]
-    """One observation's shape."""
-    action_shape: tuple[int, ...]
-    """One action's shape, ``(A,)``."""
-    action_low: tuple[float, ...]
-    """Lower action bounds (flattened)."""
-    action_high: tuple[float, ...]
-    """Upper action bounds (flattened)."""
-
-    def __post_init__(self) -> None:
-        for name, cast in (("obs_shape", int), ("action_shape", int), ("action_low", float), ("action_high", float)):
-            object.__setattr__(self, name, tuple(cast(v) for v in np.asarray(getattr(self, name)).ravel()))
-
-    @classmethod
-    def from_meta(cls, meta: Any) -> ModelSpec:
-        """From anything with the same fields (a dataset's meta)."""
-        return cls(**{f.name: getattr(meta, f.name) for f in fields(cls)})
-
-    @property
-    def action_dim(self) -> int:
-        return int(np.prod(self.action_shape))
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
 
 def checkpoint_path(path: str | os.PathLike[str]) -> Path:
@@ -108,7 +73,7 @@ def save_checkpoint(
     path: str | os.PathLike[str],
     model: RSSM,
     model_config: RSSMConfig,
-    spec: ModelSpec,
+    spec: TaskSpec,
     *,
     step: int = 0,
     train_config: TrainConfig | None = None,
@@ -129,7 +94,7 @@ def save_checkpoint(
         "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "model_config": asdict(model_config),
         "train_config": asdict(train_config) if train_config is not None else None,
-        "spec": spec.to_dict(),
+        "spec": spec.spec.to_json(),
         "normalization": normalization,
         "optimizer": _to_cpu(optimizer.state_dict()) if optimizer is not None else None,
         "rng": rng,
@@ -166,15 +131,15 @@ def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     return payload
 
 
-def spec_of(payload: dict[str, Any], file: Path | str = "checkpoint") -> ModelSpec:
-    """The checkpoint's ModelSpec; CheckpointError if it has none or a malformed one."""
+def spec_of(payload: dict[str, Any], file: Path | str = "checkpoint") -> TaskSpec:
+    """The checkpoint's TaskSpec; CheckpointError if it has none or a malformed one."""
     try:
-        return ModelSpec(**payload["spec"])
+        return TaskSpec(**payload["spec"])
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{file}: checkpoint has no valid spec ({type(e).__name__}: {e})") from None
 
 
-def build_model(payload: dict[str, Any], file: Path | str = "checkpoint") -> tuple[RSSM, RSSMConfig, ModelSpec]:
+def build_model(payload: dict[str, Any], file: Path | str = "checkpoint") -> tuple[RSSM, RSSMConfig, TaskSpec]:
     """A model with the checkpoint's weights (on the CPU), its config and spec."""
     try:
         config = RSSMConfig(**payload["model_config"])
@@ -186,7 +151,7 @@ def build_model(payload: dict[str, Any], file: Path | str = "checkpoint") -> tup
     return model, config, spec
 
 
-def check_spec(spec: ModelSpec, file: Path | str, expect_task: str | None, expect_obs_shape: Any) -> None:
+def check_spec(spec: TaskSpec, file: Path | str, expect_task: str | None, expect_obs_shape: Any) -> None:
     """CheckpointError naming both sides if ``spec`` is not for ``expect_task`` / ``expect_obs_shape``."""
     if expect_task is not None and spec.task != expect_task:
         raise CheckpointError(f"{file}: model was trained on task {spec.task!r}, but {expect_task!r} was asked for")
@@ -202,7 +167,7 @@ def load_model(
     expect_task: str | None = None,
     expect_obs_shape: tuple[int, ...] | None = None,
     device: str | torch.device = "cpu",
-) -> tuple[RSSM, ModelSpec]:
+) -> tuple[RSSM, TaskSpec]:
     """Load ``OUT`` (its ``latest.pt``) or a checkpoint file as an eval-mode model on ``device`` and its spec.
 
     Raises:

@@ -66,15 +66,6 @@ class RSSMConfig:
     """Channel multiplier of the pixel conv stack (32 gives 32-64-128-256 and a 1024 embedding)."""
 
 
-#: Named model sizes: ``planet`` is the paper's, ``cpu`` what trains in minutes on two CPU cores, ``tiny`` for
-#: tests and smoke runs.
-RSSM_PRESETS: dict[str, RSSMConfig] = {
-    "planet": RSSMConfig(),
-    "cpu": RSSMConfig(deter=200, stoch=30, hidden=200, layers=2, embed=200, depth=32),
-    "tiny": RSSMConfig(deter=32, stoch=8, hidden=32, layers=1, embed=32, depth=4),
-}
-
-
 class LatentState(NamedTuple):
     """The belief s = (h, z): ``deter [*B, D]``, ``stoch [*B, S]`` (``*B`` = ``B`` or ``B, L``)."""
 

@@ -6,20 +6,7 @@ train-model script hands it the sequence sampler wrapped in ``BlockSeededBatches
 batch drawn at step i a function of (seed, i) alone — what lets ``--resume`` reproduce an
 uninterrupted run exactly.
 
-Presets (``PRESETS[name] -> (RSSMConfig, TrainConfig)``):
-
-* ``planet`` — PlaNet's: GRU 200, stochastic 30, hidden 200, batch 50 × length 50, Adam lr 1e-3,
-  eps 1e-4, clip 1000, free nats 3, reward loss × 10.
-* ``cpu`` (default) — the same model sizes (GRU 200, stochastic 30, hidden 2×200) and optimizer, batch
-  16 × length 32 (512 steps per update instead of 2500), free nats 1 and KL balancing 0.8 (DreamerV2's).
-  The last two matter most on proprio inputs: with free nats 3 the cartpole model's KL settled at ~2.4,
-  under the clamp, so the prior (what planning imagines with) got no gradient; on the same 100 episodes
-  and 3000 updates CEM through the model scored 160 (PlaNet's KL), 393 (free nats 1) and 774 (free nats
-  1 + balancing 0.8). Measured on the shared 2-core machine with one
-  torch thread, proprio cartpole: 11.5 updates/s (``planet``: 4.8 updates/s), so 5000 updates take
-  about 7 minutes.
-* ``tiny`` — GRU 32, stochastic 8, hidden 32 (one layer), conv depth 4, batch 8 × length 20: tests and
-  smoke runs only.
+Named settings (``planet``, ``cpu``, ``tiny``) are in ``world_model.presets``.
 """
 
 from __future__ import annotations
@@ -33,7 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from world_model.rssm import RSSM, RSSM_PRESETS, Gaussian, RSSMConfig, kl_divergence
+from world_model.rssm import RSSM, Gaussian, kl_divergence
 
 NONFINITE_POLICIES = ("stop", "skip")
 FREE_NATS_MODES = ("step", "mean")
@@ -70,14 +57,6 @@ class TrainConfig:
     """Steps rewards are predicted open loop in validation (PlaNet's planning horizon)."""
     on_nonfinite: str = "stop"
     """A non-finite loss or gradient: ``stop`` (raise, keep the last checkpoint) or ``skip`` the batch."""
-
-
-TRAIN_PRESETS: dict[str, TrainConfig] = {
-    "planet": TrainConfig(batch=50, length=50, free_nats_mode="step"),
-    "cpu": TrainConfig(batch=16, length=32, free_nats=1.0, free_nats_mode="mean", kl_balance=0.8),
-    "tiny": TrainConfig(batch=8, length=20),
-}
-PRESETS: dict[str, tuple[RSSMConfig, TrainConfig]] = {k: (RSSM_PRESETS[k], TRAIN_PRESETS[k]) for k in TRAIN_PRESETS}
 
 
 class NonFiniteLossError(RuntimeError):
