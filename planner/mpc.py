@@ -31,11 +31,10 @@ import torch
 from torch import Tensor
 
 from planner.optimizers.base import Optimizer
+from planner.search import Callback, search_step
 
-#: ``callback(iteration, candidates, returns, state)`` once per iteration: candidates ``[N, H, A]``,
-#: returns ``[N]`` and the optimizer's state dict with one environment; ``[E, N, H, A]``, ``[E, N]``
-#: and each state entry stacked to ``[E, ...]`` with several.
-Callback = Callable[[int, Tensor, Tensor, dict[str, Tensor]], None]
+__all__ = ["MPC", "Callback", "Plan"]
+
 
 
 @dataclass(frozen=True)
@@ -71,6 +70,10 @@ class MPC:
         noise_std: standard deviation of Gaussian exploration noise added to the executed action,
             which is then clipped to the bounds again.
         seed: seeds the exploration noise.
+        prior: called at the start of every decision (one environment only): an action sequence
+            ``[H, A]`` (e.g. a policy's rollout from the current state) or None. It becomes the last
+            candidate of the decision's first batch, and families with a data-space mean (CEM, iCEM,
+            MPPI, rank ES) start their distribution there (``Optimizer.start_at``).
     """
 
     def __init__(
@@ -81,6 +84,7 @@ class MPC:
         warm_start: bool = True,
         noise_std: float = 0.0,
         seed: int = 0,
+        prior: Callable[[], Tensor | None] | None = None,
     ) -> None:
         if envs < 1:
             raise ValueError(f"envs must be >= 1, got {envs}")
@@ -101,6 +105,9 @@ class MPC:
             raise ValueError(f"iterations must be >= 1, got {iterations}")
         if not noise_std >= 0:
             raise ValueError(f"noise_std must be >= 0, got {noise_std}")
+        if prior is not None and envs != 1:
+            raise ValueError(f"a prior plans one environment, this MPC plans {envs}")
+        self.prior = prior
         self.envs = envs
         self.iterations = iterations
         self.warm_start = warm_start
@@ -136,21 +143,10 @@ class MPC:
         iterations = self.optimizers[0].iterations if self.iterations is None else self.iterations
         before = self.optimizers[0].evaluations
         finite = torch.zeros(self.envs, dtype=torch.bool, device=self.generator.device)  # [E] any finite return?
+        prior = self._prior_row()
         for i in range(iterations):
-            asked = [opt.ask() for opt in self.optimizers]
-            sizes = {c.shape[0] for c in asked}
-            if len(sizes) != 1:
-                raise RuntimeError(f"the environments' optimizers asked different populations {sorted(sizes)}")
-            candidates = asked[0] if self.envs == 1 else torch.stack(asked)
-            with torch.no_grad():
-                returns = torch.as_tensor(fn(candidates))
-            if tuple(returns.shape) != tuple(candidates.shape[:-2]):
-                raise ValueError(f"evaluator returned {list(returns.shape)} for candidates {list(candidates.shape)}, "
-                                 f"expected {list(candidates.shape[:-2])}")
-            rows = [returns] if self.envs == 1 else returns.unbind(0)
-            for e, (opt, c, r) in enumerate(zip(self.optimizers, asked, rows, strict=True)):
-                opt.tell(c, r)
-                finite[e] |= bool(torch.isfinite(r).any())
+            candidates, returns = search_step(self.optimizers, fn, [prior] if i == 0 else None)
+            finite |= torch.isfinite(returns.reshape(self.envs, -1)).any(1).to(finite.device)
             if callback is not None:
                 callback(i, candidates, returns, self._states())
         solution = torch.stack([opt.solution() for opt in self.optimizers])  # [E, H, A]
@@ -190,6 +186,19 @@ class MPC:
             fallback=squeeze(fallback),
         )
         return squeeze(action)
+
+    def _prior_row(self) -> Tensor | None:
+        """This decision's prior plan ``[H, A]``, clipped, with the optimizer's start moved there (or None)."""
+        if self.prior is None:
+            return None
+        prior = self.prior()
+        if prior is None:
+            return None
+        opt = self.optimizers[0]
+        prior = opt.clip(torch.as_tensor(prior, dtype=torch.float32, device=opt.device))
+        assert tuple(prior.shape) == opt.shape, f"prior must be {list(opt.shape)}, got {list(prior.shape)}"
+        opt.start_at(prior)
+        return prior
 
     def _fallback_plans(self) -> Tensor:
         """``[E, H, A]``: last decision's plans shifted one step (end padded with the bounds' middle), or

@@ -15,20 +15,16 @@ with ``mid``/``half`` the middle and half width of the action box, so θ = 0 is 
 ``Policy.to_dict`` / ``make_policy`` turn a policy into plain data and back; the files are written
 and read in ``world_model.policy_files`` (this package writes no files).
 
-``PriorMixin`` / ``with_prior`` make any optimizer class take a prior candidate (a policy's
-imagined action sequence) into its first batch of every decision.
+A policy's imagined action sequence becomes a planning prior through ``MPC(prior=...)``.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from typing import Any, ClassVar
 
 import torch
 from torch import Tensor
-
-from planner.optimizers.base import Optimizer
 
 KINDS = ("linear", "mlp")
 
@@ -182,66 +178,6 @@ def make_policy(kind: str, obs_dim: int, low: Any, high: Any, obs_mean: Any = No
 
 
 # ---------------------------------------------------------------------- prior candidates for MPC
-class PriorMixin:
-    """Mixed in before an optimizer class: the first ``ask()`` of every decision carries a prior candidate.
-
-    ``prior_source()`` is called at the first ask after ``reset()`` or ``shift()`` (a new decision)
-    and gives ``[*shape]`` (or None for no prior this time); its last row of candidates is replaced
-    by the prior, so the optimizer is told its return like any other candidate (elite-based
-    families then refit around it when it is good). Optimizers with a data-space Gaussian ``mean``
-    attribute of the candidate's shape (CEM, iCEM, MPPI, rank ES) also start their distribution at
-    the prior; the others (OpenAI ES's read-only mean, CMA-ES in its normalized space, GA, local,
-    Hooke-Jeeves, Nelder-Mead) get the candidate only, since they expose no public way to move
-    their start.
-    """
-
-    prior_source: Callable[[], Tensor | None] | None = None
-
-    def _reset(self) -> None:  # type: ignore[misc]
-        super()._reset()  # type: ignore[misc]
-        self._prior_pending = True
-
-    def shift(self, steps: int = 1) -> None:
-        super().shift(steps)  # type: ignore[misc]
-        self._prior_pending = True
-
-    def ask(self) -> Tensor:
-        pending = getattr(self, "_prior_pending", True)
-        prior = self.prior_source() if pending and self.prior_source is not None else None
-        self._prior_pending = False
-        if prior is not None:
-            prior = self.clip(torch.as_tensor(prior, dtype=torch.float32, device=self.device))  # type: ignore[attr-defined]
-            assert tuple(prior.shape) == self.shape, (  # type: ignore[attr-defined]
-                f"prior must be {list(self.shape)}, got {list(prior.shape)}"  # type: ignore[attr-defined]
-            )
-            mean = getattr(self, "mean", None)
-            settable = not isinstance(getattr(type(self), "mean", None), property)
-            if settable and isinstance(mean, Tensor) and tuple(mean.shape) == self.shape:  # type: ignore[attr-defined]
-                self.mean = prior.to(mean.dtype).clone()
-        candidates = super().ask()  # type: ignore[misc]
-        if prior is not None:
-            candidates = candidates.clone()
-            candidates[-1] = prior
-        return candidates
-
-
-_PRIOR_CLASSES: dict[type, type] = {}
-
-
-def with_prior(opt: Optimizer, prior_source: Callable[[], Tensor | None]) -> Optimizer:
-    """A fresh optimizer like ``opt`` (same class, shape, bounds, seed, options) that injects ``prior_source()``."""
-    cls = type(opt)
-    if issubclass(cls, PriorMixin):
-        cls = cls.__mro__[2]
-    sub = _PRIOR_CLASSES.get(cls)
-    if sub is None:
-        sub = _PRIOR_CLASSES[cls] = type(f"{cls.__name__}WithPrior", (PriorMixin, cls), {})
-    new = sub(opt.shape, low=opt.low, high=opt.high, seed=opt.seed, device=opt.device, **opt.options)
-    new.prior_source = prior_source
-    new.reset()
-    return new
-
-
 def discount_weights(horizon: int, discount: float, like: Tensor | None = None) -> Tensor:
     """``[γ^0, ..., γ^{T-1}]`` as a float64 tensor (on ``like``'s device)."""
     if not 0.0 < discount <= 1.0 or math.isnan(discount):

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -10,8 +10,40 @@ from torch import Tensor
 
 from planner.optimizers.base import Optimizer
 
-#: ``callback(iteration, candidates [N, *shape], returns [N], state)`` after every iteration.
+#: ``callback(iteration, candidates [N, *shape], returns [N], state)`` after every iteration; the MPC
+#: controller calls it with ``[E, N, *shape]``, ``[E, N]`` and each state entry stacked to ``[E, ...]``
+#: when it plans several environments together.
 Callback = Callable[[int, Tensor, Tensor, dict[str, Tensor]], None]
+
+
+def search_step(opts: Sequence[Optimizer], fn: Callable[[Tensor], Tensor],
+                last_rows: Sequence[Tensor | None] | None = None) -> tuple[Tensor, Tensor]:  # fmt: skip
+    """One round of ask → evaluate → tell: what ``optimize`` and the MPC controller both iterate.
+
+    One optimizer: ``fn`` gets its candidates ``[N, *shape]`` and returns ``[N]``. Several (one per
+    environment, asking equal populations): ``fn`` gets them stacked, ``[E, N, *shape]``, in one call and
+    returns ``[E, N]``, row ``e`` told to optimizer ``e``. ``last_rows[e]`` (``[*shape]``, e.g. a policy's
+    action sequence) replaces optimizer ``e``'s last candidate, evaluated and told like the others (as
+    TD-MPC2 writes its policy's samples into its candidates). Returns ``(candidates, returns)`` as evaluated.
+    """
+    asked = [opt.ask() for opt in opts]
+    for e, row in enumerate(last_rows or ()):
+        if row is not None:
+            asked[e] = asked[e].clone()
+            asked[e][-1] = row
+    sizes = {c.shape[0] for c in asked}
+    if len(sizes) != 1:
+        raise RuntimeError(f"the environments' optimizers asked different populations {sorted(sizes)}")
+    candidates = asked[0] if len(opts) == 1 else torch.stack(asked)
+    with torch.no_grad():
+        returns = torch.as_tensor(fn(candidates))
+    lead = tuple(candidates.shape[: 1 if len(opts) == 1 else 2])
+    if tuple(returns.shape) != lead:
+        raise ValueError(f"evaluator returned {list(returns.shape)} for candidates {list(candidates.shape)}, "
+                         f"expected {list(lead)}")  # fmt: skip
+    for opt, c, r in zip(opts, asked, [returns] if len(opts) == 1 else returns.unbind(0), strict=True):
+        opt.tell(c, r)
+    return candidates, returns
 
 
 @dataclass
@@ -49,12 +81,7 @@ def optimize(
     start = opt.evaluations
     history: list[dict[str, float]] = []
     for i in range(iterations):
-        candidates = opt.ask()
-        with torch.no_grad():
-            returns = fn(candidates)
-        if tuple(returns.shape) != (candidates.shape[0],):
-            raise ValueError(f"evaluate returned {list(returns.shape)}, expected [{candidates.shape[0]}]")
-        opt.tell(candidates, returns)
+        candidates, returns = search_step([opt], fn)
         finite = returns[torch.isfinite(returns)]
         history.append(
             {

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from planner import make_optimizer, optimize
-from planner.policies import LinearPolicy, MLPPolicy, make_policy, with_prior
+from planner.policies import LinearPolicy, MLPPolicy, make_policy
 from world_model.policy_eval import (
     LatentPolicyEvaluator,
     SimulatorPolicyEvaluator,
@@ -273,22 +273,33 @@ def test_latent_batched_equals_loop_with_common_noise() -> None:
 
 
 # ---------------------------------------------------------------------- priors for MPC
-def test_with_prior_injects_the_prior_and_starts_there() -> None:
+def test_a_prior_is_the_last_candidate_of_each_decision_and_its_start() -> None:
+    from planner.mpc import MPC
+
     prior = torch.full((4, 1), 0.5)
-    calls = []
+    calls, firsts = [], []
 
     def source() -> torch.Tensor:
         calls.append(1)
         return prior
 
-    base = make_optimizer("cem", shape=(4, 1), seed=0, population=10, elites=3, iterations=2)
-    opt = with_prior(base, source)
-    assert type(opt).__name__ == "CEMWithPrior" and opt.options == base.options
-    first = opt.ask()
-    assert torch.equal(first[-1], prior) and torch.equal(opt.mean, prior) and len(calls) == 1
-    opt.tell(first, torch.arange(10.0))
-    assert not torch.equal(opt.ask()[-1], prior) and len(calls) == 1  # once per decision
-    opt.shift(1)
-    assert torch.equal(opt.ask()[-1], prior) and len(calls) == 2
-    hj = with_prior(make_optimizer("hooke-jeeves", shape=(4, 1), seed=0), source)
-    assert torch.equal(hj.ask()[-1], prior)
+    def record(i: int, candidates: torch.Tensor, returns: torch.Tensor, state: dict) -> None:
+        firsts.append((i, candidates.clone(), state["mean"].clone() if "mean" in state else None))
+
+    opt = make_optimizer("cem", shape=(4, 1), seed=0, population=10, elites=3, iterations=2)
+    mpc = MPC(opt, iterations=2, prior=source)
+    sphere = lambda c: -((c - 0.2) ** 2).sum((-1, -2))  # noqa: E731
+    mpc.act(sphere, callback=record)
+    assert len(calls) == 1 and torch.equal(firsts[0][1][-1], prior)  # the first batch's last row, once per decision
+    assert not torch.equal(firsts[1][1][-1], prior)
+    # The search started at the prior: every first-batch row but the prior is mean 0.5 + std · noise.
+    again = make_optimizer("cem", shape=(4, 1), seed=0, population=10, elites=3, iterations=2)
+    again.start_at(prior)
+    assert torch.equal(firsts[0][1][:-1], again.ask()[:-1])
+    mpc.act(sphere, callback=record)
+    assert len(calls) == 2 and torch.equal(firsts[2][1][-1], prior)
+    hj = MPC(make_optimizer("hooke-jeeves", shape=(4, 1), seed=0), iterations=1, prior=source)
+    hj.act(sphere, callback=record)
+    assert torch.equal(firsts[-1][1][-1], prior)  # a family without a mean still gets the candidate
+    with pytest.raises(ValueError, match="a prior plans one environment"):
+        MPC(lambda e: make_optimizer("cem", shape=(4, 1), seed=e), envs=2, prior=source)

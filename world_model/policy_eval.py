@@ -549,11 +549,9 @@ def check_policy_fits(policy: Policy, obs_dim: int, low: Any, high: Any) -> None
 def attach_policy_prior(mpc: Any, prior_source: Callable[[], Tensor | None]) -> None:
     """Make ``mpc`` (one environment) put ``prior_source()`` — ``[H, A]``, e.g. a policy's rollout from the
     current state — among its first candidates each decision and start its distribution there."""
-    from planner.policies import with_prior
-
     if len(mpc.optimizers) != 1:
         raise ValueError(f"a policy prior needs one environment, the MPC plans {len(mpc.optimizers)}")
-    mpc.optimizers[0] = with_prior(mpc.optimizers[0], prior_source)
+    mpc.prior = prior_source
     mpc.reset()
 
 

@@ -134,6 +134,11 @@ class Optimizer:
         if steps and len(self.shape) >= 2:
             self._shift(min(int(steps), self.shape[0]))
 
+    def start_at(self, x: Tensor) -> None:
+        """Centre the next candidates on ``x [*shape]`` (a prior's plan), where the family has a data-space
+        mean to move; the others (population, simplex and pattern methods, CMA-ES's normalized space,
+        OpenAI ES) ignore it and see the prior only as a candidate."""
+
     @property
     def state(self) -> dict[str, Tensor]:
         """A snapshot (copies) of the distribution or population, for logging."""

@@ -62,6 +62,9 @@ class DiagonalGaussian(Optimizer):
         self.mean = self.init_mean.clone()
         self.std = self.init_std.clone()
 
+    def start_at(self, x: Tensor) -> None:
+        self.mean = x.to(self.mean.dtype).clone()
+
     def sample(self, n: int) -> Tensor:
         """``n`` draws from N(mean, diag std²), ``[n, *shape]`` (not yet clipped)."""
         return self.mean + self.std * self.randn(n)

@@ -76,6 +76,9 @@ class RankES(Optimizer):
         self.mean = self.center.clone()
         self.sigma = self.init_sigma.clone()
 
+    def start_at(self, x: Tensor) -> None:
+        self.mean = x.to(self.mean.dtype).clone()
+
     def _ask(self) -> Tensor:
         eps = self.randn(self.options["population"] // 2)
         return self.mean + self.sigma * torch.cat([eps, -eps], 0)
