@@ -195,8 +195,8 @@ def main(argv: list[str] | None = None) -> int:
                     action = agent(obs, callback=rec.plan_callback(decision, env_step, elites=elites))
                     plan = mpc.last_plan
                     plan_ms.append(plan.time_ms)
-                    evaluator = getattr(agent, "evaluator", None)
-                    if evaluator is not None and hasattr(evaluator, "rollout"):
+                    evaluator = agent.evaluator  # None for a fixed policy
+                    if evaluator is not None:
                         if rec.heavy(decision):
                             rec.log_imagined(decision, env_step, evaluator.rollout, plan=plan.solution)
                         if rec.enabled:
@@ -219,8 +219,7 @@ def main(argv: list[str] | None = None) -> int:
                 results.update(_cli.episode_summary(results["returns"]), ms_per_decision=float(np.mean(plan_ms)))
                 _cli.atomic_write_json(out / RESULTS, results)
     finally:
-        if hasattr(agent, "close"):
-            agent.close()
+        agent.close()
     print(
         f"{env.task} {args.optimizer} model={args.model}: return {results['mean']:.1f} ± {results['stderr'] or 0:.1f} "
         f"over {args.episodes} episodes, {results['ms_per_decision']:.0f} ms/decision -> {out / RESULTS}"

@@ -62,6 +62,9 @@ class LatentAgent:
         self._decision += 1
         return action.detach().cpu().numpy().astype(np.float32)
 
+    def close(self) -> None:
+        """Nothing to release (the simulator agent has rollout threads to stop)."""
+
 
 class SimulatorAgent:
     """Plans through MuJoCo itself from the environment's true current state.

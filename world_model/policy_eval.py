@@ -214,15 +214,6 @@ class LatentPolicyEvaluator(PolicyEvaluator):
     def num_starts(self) -> int:
         return int(self.starts.deter.shape[0])
 
-    def _prior_step(self, state: LatentState, action: Tensor, eps: Tensor | None) -> LatentState:
-        # One step of RSSM.imagine with the noise passed in (imagine draws its own per batch row, which
-        # would give each candidate different noise). Uses the model's transition pieces directly.
-        model = self.model
-        deter = model._deter(state, action)
-        prior = model._gaussian(model.prior_net(deter))
-        stoch = prior.mean if eps is None else prior.mean + prior.std * eps
-        return LatentState(deter, stoch)
-
     @torch.no_grad()
     def _simulate(self, theta: Tensor) -> tuple[Tensor, Tensor]:
         model, dev = self.model, self.model.device
@@ -238,7 +229,7 @@ class LatentPolicyEvaluator(PolicyEvaluator):
             obs = model.to_observation(model.decode(state)).reshape(p, m, -1)
             a = self.policy.act(theta, obs)  # [P, m, A]
             eps = None if noise is None else noise[t].expand(p, m, s).reshape(p * m, s)
-            state = self._prior_step(state, a.reshape(p * m, -1), eps)
+            state = self.model.prior_step(state, a.reshape(p * m, -1), eps)
             rewards.append(model.reward(state).reshape(p, m))
             actions.append(a)
         return torch.stack(rewards, -1).to(torch.float64), torch.stack(actions, -2)
@@ -507,6 +498,9 @@ class PolicyController:
     ``last_plan`` is a one-step ``planner.Plan`` with the decision's wall time.
     """
 
+    #: No model to roll plans out in (the agents' ``evaluator``, which run-mpc's recording reads).
+    evaluator = None
+
     def __init__(self, policy: Policy, theta: Tensor) -> None:
         self.policy, self.theta = policy, torch.as_tensor(theta, dtype=torch.float32).reshape(1, -1)
         assert self.theta.shape[1] == policy.dim, f"theta must be [{policy.dim}], got {list(self.theta.shape)}"
@@ -603,8 +597,7 @@ def apply_policy_flags(agent: Any, mpc: Any, env: Any, model: RSSM | None, *, po
     policy, theta = load_policy(policy_file if policy_file is not None else prior_file)
     check_policy_fits(policy, int(np.prod(env.obs_shape)), env.action_low, env.action_high)
     if policy_file is not None:
-        if hasattr(agent, "close"):
-            agent.close()
+        agent.close()
         controller = PolicyController(policy, theta)
         return controller, controller
     horizon = mpc.shape[0]

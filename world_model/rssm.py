@@ -235,6 +235,14 @@ class RSSM(nn.Module):
     def _deter(self, state: LatentState, action: Tensor) -> Tensor:
         return self.gru(self.pre_gru(torch.cat([state.stoch, action], -1)), state.deter)
 
+    def prior_step(self, state: LatentState, action: Tensor, noise: Tensor | None = None) -> LatentState:
+        """One step of the transition prior: ``state [B]``, ``action [B, A]`` -> the next state ``[B]``, its
+        stochastic part the prior's mean plus std · ``noise [B, S]`` (the mean when ``noise`` is None). The
+        caller owns the noise, so several rollouts can share it (``imagine`` draws its own)."""
+        deter = self._deter(state, action)
+        prior = self._gaussian(self.prior_net(deter))
+        return LatentState(deter, prior.mean if noise is None else prior.mean + prior.std * noise)
+
     def _check_state(self, state: LatentState, batch: int, who: str) -> None:
         expect = (batch, self.deter_size), (batch, self.stoch_size)
         got = tuple(state.deter.shape), tuple(state.stoch.shape)
@@ -342,12 +350,9 @@ class RSSM(nn.Module):
         noise = self._noise((H, B, self.stoch_size), sample, actions, generator)
         deters, stochs = [], []
         for t in range(H):
-            deter = self._deter(state, actions[:, t])
-            prior = self._gaussian(self.prior_net(deter))
-            stoch = prior.mean if noise is None else prior.mean + prior.std * noise[t]
-            state = LatentState(deter, stoch)
-            deters.append(deter)
-            stochs.append(stoch)
+            state = self.prior_step(state, actions[:, t], None if noise is None else noise[t])
+            deters.append(state.deter)
+            stochs.append(state.stoch)
         return LatentState(torch.stack(deters, 1), torch.stack(stochs, 1))
 
     @staticmethod
