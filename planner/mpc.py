@@ -139,6 +139,10 @@ class MPC:
         ``envs == 1`` and ``[E, N, H, A]`` -> ``[E, N]`` otherwise; it is bound to the current states.
         """
         start = time.perf_counter()
+        shape = getattr(evaluator, "shape", None)  # an Evaluator says what it scores; a bare callable does not
+        if shape is not None and tuple(shape) != self.shape:
+            raise ValueError(f"the evaluator scores candidates of shape {list(shape)}, the MPC plans "
+                             f"{list(self.shape)} (H, A): give both the same horizon")  # fmt: skip
         fn = evaluator.evaluate if hasattr(evaluator, "evaluate") else evaluator
         iterations = self.optimizers[0].iterations if self.iterations is None else self.iterations
         before = self.optimizers[0].evaluations

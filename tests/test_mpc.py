@@ -182,3 +182,20 @@ def test_mpc_refuses_bad_setups() -> None:
     got = []
     mpc.act(lambda c: got.append(c.shape) or torch.zeros(c.shape[0]))
     assert got[0] == (100, H, 1)
+
+
+def test_an_evaluator_of_another_horizon_is_refused_before_anything_is_evaluated() -> None:
+    from planner import make_optimizer
+
+    class Wrong:
+        shape = (7, 1)
+        calls = 0
+
+        def evaluate(self, candidates: torch.Tensor) -> torch.Tensor:
+            Wrong.calls += 1
+            return candidates.sum((-1, -2))
+
+    mpc = MPC(make_optimizer("cem", (5, 1), population=8, elites=2), iterations=2)
+    with pytest.raises(ValueError, match=r"scores candidates of shape \[7, 1\], the MPC plans \[5, 1\]"):
+        mpc.act(Wrong())
+    assert Wrong.calls == 0

@@ -36,7 +36,6 @@ class LatentAgent:
 
     def __init__(self, model: RSSM, mpc: MPC, particles: int = 1, seed: int = 0) -> None:
         self.model, self.mpc, self.particles, self.seed = model, mpc, particles, seed
-        self.horizon = mpc.shape[0]
         self.reset()
 
     def reset(self) -> None:
@@ -55,7 +54,8 @@ class LatentAgent:
         prev = self.model.initial_state(1, device) if self.belief is None else self.belief
         self.belief = self.model.filter_step(prev, self._last_action, o)
         self.evaluator = LatentEvaluator(
-            self.model, self.belief, self.horizon, particles=self.particles, seed=self.seed * 1_000_003 + self._decision
+            self.model, self.belief, self.mpc.shape[0], particles=self.particles,
+            seed=self.seed * 1_000_003 + self._decision,
         )
         action = self.mpc.act(self.evaluator, callback=callback)
         self._last_action = action.to(device).reshape(1, -1)
