@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 
 from world_model import cli as _cli  # first: sets MUJOCO_GL before mujoco is imported
 from world_model import recording as _recording
+from world_model.recording import RaceCallback
 
 # torch and the project's packages are imported where they are used, so a mistyped flag is
 # reported at once instead of after torch's import (seconds on a busy machine).
@@ -75,9 +76,6 @@ OPTIONS_LQR: dict[str, dict[str, Any]] = {
     "nelder-mead": {},
 }
 
-#: ``callback(terrain, optimizer, seed, iteration, candidates [N, *shape], returns [N], state)``
-#: after every told batch of every run (the hook logging attaches to).
-RaceCallback = Callable[[str, str, int, int, "Tensor", "Tensor", "dict[str, Tensor]"], None]
 
 
 def run_budget(

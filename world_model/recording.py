@@ -59,6 +59,7 @@ from typing import Any
 
 import numpy as np
 
+from planner.search import Callback
 from world_model.cli import RunError, UsageError, atomic_write_bytes, positive_float, positive_int
 
 MAGIC = b"RRF2"
@@ -79,9 +80,8 @@ DEFAULT_TOP = 16
 #: Heavy decisions are skipped while the recorder's own time exceeds this fraction of plan time.
 DEFAULT_BUDGET = 0.04
 
-#: ``callback(iteration, candidates, returns, state)`` as ``planner.optimize`` and ``planner.mpc.MPC`` call it.
-PlanCallback = Callable[[int, Any, Any, Mapping[str, Any]], None]
-#: ``callback(terrain, optimizer, seed, iteration, candidates, returns, state)`` as scripts/race.py calls it.
+#: ``callback(terrain, optimizer, seed, iteration, candidates [N, *shape], returns [N], state)`` after every
+#: told batch of every run of scripts/race.py (the hook its recording attaches to).
 RaceCallback = Callable[[str, str, int, int, Any, Any, Mapping[str, Any]], None]
 
 _PALETTE = [
@@ -175,7 +175,7 @@ class Recorder:
         """Whether ``decision`` gets full detail (frames, bar charts, imagined rollouts); never when off."""
         return False
 
-    def plan_callback(self, decision: int, env_step: int, elites: int | None = None) -> PlanCallback | None:
+    def plan_callback(self, decision: int, env_step: int, elites: int | None = None) -> Callback | None:
         """The per-iteration callback for this decision's search (None when off: no overhead at all).
 
         ``elites`` is the optimizer's K (default: the best 10%). With several environments planned
@@ -306,7 +306,7 @@ class RerunRecorder(Recorder):
             self._decided = (decision, decision % self.every == 0 and within)
         return self._decided[1]
 
-    def plan_callback(self, decision: int, env_step: int, elites: int | None = None) -> PlanCallback | None:
+    def plan_callback(self, decision: int, env_step: int, elites: int | None = None) -> Callback | None:
         heavy = self.heavy(decision)
         self._mark = time.perf_counter()
 
