@@ -19,7 +19,6 @@ import argparse
 import ctypes
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -100,7 +99,7 @@ def main() -> None:
                     if counters[i] is not None:
                         stages[i].append([c / (B * H) for c in counters[i]])
     width = max(len(s) for s in args.sources)
-    report: dict = {"command": "python benchmarks/kernel_ab.py " + " ".join(sys.argv[1:]), "cpu": cpu_model(),
+    report: dict = {"command": "python benchmarks/kernel_ab.py " + " ".join(sys.argv[1:]), "cpu": ckernels.cpu_model(),
                     "cpu_flags": ckernels.simd_flags(), "cflags": list(ckernels.flags()), "population": B, "horizon": H,
                     "rounds": args.rounds, "sources": []}  # fmt: skip
     for i, s in enumerate(args.sources):
@@ -125,17 +124,6 @@ def main() -> None:
         tmp = args.json.with_name(f".{args.json.name}.tmp")
         tmp.write_text(json.dumps(report, indent=1) + "\n")
         os.replace(tmp, args.json)
-
-
-def cpu_model() -> str:
-    """``model name`` of /proc/cpuinfo (lscpu's Model name)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
 
 
 if __name__ == "__main__":

@@ -158,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
             "clock": clock, "repeats": repeats, "quick": args.quick, "chunk": DEFAULT_CHUNK,
             "c_kernels": "loaded" if ckernels.load() is not None else ckernels.why_not(),
             "model": "RSSM proprio, deter 200, stoch 30, hidden 200, reward head 230-200-200-1, action 1, random",
-            "torch": torch.__version__, "python": platform.python_version(), "cpu": _cpu_name(),
+            "torch": torch.__version__, "python": platform.python_version(), "cpu": ckernels.cpu_model(),
             "cpu_count": os.cpu_count(), "loadavg_start": load_start, "loadavg_end": os.getloadavg(),
             "command": "python scripts/bench_planner.py " + " ".join(sys.argv[1:] if argv is None else argv),
         },
@@ -169,16 +169,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.plot is not None:
         _cli.atomic_write_bytes(args.plot, _plot(scaling, sweeps, clock, args.threads))
     return 0
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def _fmt(x: float | None, spec: str = ".2f") -> str:

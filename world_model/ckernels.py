@@ -66,13 +66,25 @@ def cache_dir() -> Path:
 
 
 def _cpu_flags() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("flags", "Features")):
-                return line
-    except OSError:
-        pass
+    for line in _cpuinfo():
+        if line.startswith(("flags", "Features")):
+            return line
     return platform.processor()
+
+
+def cpu_model() -> str:
+    """The CPU's ``model name`` (lscpu's Model name), for labelling speed figures."""
+    for line in _cpuinfo():
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return platform.processor() or "unknown"
+
+
+def _cpuinfo() -> list[str]:
+    try:
+        return Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return []
 
 
 def simd_flags() -> list[str]:
