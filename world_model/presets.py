@@ -9,8 +9,9 @@
   Adam lr 1e-3, eps 1e-4, clip 1000, free nats 3 clamped per time step, plain KL, reward loss × 10.
 * ``cpu`` (the trainers' default) — what two CPU cores afford: N=100, K=10, I=4 with warm start (4.8k
   transitions per decision); the same model; batch 16 × 32 (512 steps per update instead of 2500),
-  free nats 1 and DreamerV2's KL balancing α = 0.8. The KL settings matter most on proprio inputs
-  (BENCHMARKS.md, the KL ablation; ``benchmarks/kl_ablation.py``).
+  free nats 1 clamped per time step (PlaNet's form) and DreamerV2's KL balancing α = 0.8. The KL
+  settings matter most on proprio inputs; the per-step clamp beat the clamp on the mean in the KL
+  ablation (BENCHMARKS.md; ``benchmarks/kl_ablation.py``).
 * ``tiny`` — tests and smoke runs only: H=6, N=20, K=4, I=2; GRU 32, stochastic 8, hidden 32 (one layer),
   conv depth 4; batch 8 × length 20.
 
@@ -58,7 +59,7 @@ def _table() -> dict[str, Preset]:
         "cpu": Preset(
             planner=PlannerPreset(horizon=12, population=100, elites=10, iterations=4, warm_start=True),
             model=planet_model,
-            train=TrainConfig(batch=16, length=32, free_nats=1.0, free_nats_mode="mean", kl_balance=0.8),
+            train=TrainConfig(batch=16, length=32, free_nats=1.0, free_nats_mode="step", kl_balance=0.8),
         ),
         "tiny": Preset(
             planner=PlannerPreset(horizon=6, population=20, elites=4, iterations=2, warm_start=True),
