@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import subprocess
@@ -24,11 +23,10 @@ def run(*args: str) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def race_module():  # noqa: ANN201
-    """scripts/race.py as a module (by its path: scripts/ is not a package)."""
-    spec = importlib.util.spec_from_file_location("race", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    """The race job (scripts/race.py runs it)."""
+    from world_model.jobs import race
+
+    return race
 
 
 def test_race_end_to_end(tmp_path: Path) -> None:

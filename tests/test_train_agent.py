@@ -87,3 +87,26 @@ def test_sigint_exits_cleanly(tmp_path: Path) -> None:
     n = EpisodeStore.open(out / "data").num_episodes
     assert run_script("train_agent", *ARGS, "--env-steps", 960, "--out", out, "--resume").returncode == 0
     assert EpisodeStore.open(out / "data").num_episodes == 6 >= n
+
+
+def test_the_online_loop_runs_in_process_and_continues_a_shorter_run_exactly(tmp_path: Path) -> None:
+    """The loop as a library call (world_model.jobs.train_agent.main, what a sweep runs in process): 480 env
+    steps then --resume to 800 gives the curve and dataset of one uninterrupted 800-step call."""
+    import torch
+
+    from world_model.jobs.train_agent import main
+
+    threads = torch.get_num_threads()
+    try:
+        args = [str(a) for a in ARGS]
+        assert main([*args, "--env-steps", "800", "--out", str(tmp_path / "whole"), "--threads", "1"]) == 0
+        assert main([*args, "--env-steps", "480", "--out", str(tmp_path / "part"), "--threads", "1"]) == 0
+        assert main([*args, "--env-steps", "800", "--out", str(tmp_path / "part"), "--threads", "1", "--resume"]) == 0
+    finally:
+        torch.set_num_threads(threads)
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]  # noqa: E731
+    assert strip(curve(tmp_path / "part")) == strip(curve(tmp_path / "whole"))
+    a, b = EpisodeStore.open(tmp_path / "whole" / "data"), EpisodeStore.open(tmp_path / "part" / "data")
+    assert a.indices() == b.indices()
+    for i in a.indices():
+        assert all((a.load(i)[k] == b.load(i)[k]).all() for k in a.load(i))
