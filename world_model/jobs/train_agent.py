@@ -115,24 +115,19 @@ def main(argv: list[str] | None = None) -> int:
     from world_model.agent import LatentAgent
     from world_model.checkpoint import (
         CheckpointError,
-        build_model,
         capture_rng,
         check_spec,
         read_checkpoint,
-        restore_rng,
         save_checkpoint,
     )
     from world_model.presets import PRESETS
-    from world_model.rssm import RSSM
     from world_model.training import (
         BlockSeededBatches,
         NonFiniteLossError,
         evaluate,
-        make_adam,
-        observation_stats,
         train,
-        train_config_from_dict,
     )
+    from world_model.training_run import new_run, resume_run
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -220,28 +215,18 @@ def main(argv: list[str] | None = None) -> int:
             if payload["extra"].get("preset") != args.preset:
                 raise UsageError(f"--preset {args.preset} differs from the run in {out} "
                                  f"({payload['extra'].get('preset')}); resume with the same preset")
-            model, model_config, _ = build_model(payload, ckpt)
-            saved = train_config_from_dict(payload["train_config"])
-            config = _cli.train_config_from_args(args, saved, resumed_from=out)
-            model.to(device)
-            adam = make_adam(model, config)
-            adam.load_state_dict(payload["optimizer"])
-            generator = torch.Generator(device=device)
-            restore_rng(payload["rng"], {"train": generator})
-            step = int(payload["step"])
-            last = dict(payload["extra"].get("last", {}))
+            try:
+                run = resume_run(payload, ckpt, spec, device,
+                                 lambda c: _cli.train_config_from_args(args, c, resumed_from=out))
+            except CheckpointError as e:
+                raise RunError(f"cannot resume from {ckpt}: {e}") from None
             del payload
         else:
-            _cli.seed_globals(args.seed)
-            model = RSSM.from_config(model_config, spec.obs_kind, spec.obs_shape, spec.action_dim)
-            if spec.obs_kind == "proprio":
-                mean, std = observation_stats([store.load(i)["obs"] for i in store.indices()[:S]])
-                model.set_normalization(torch.from_numpy(mean), torch.from_numpy(std))
-            model.to(device)
-            adam = make_adam(model, config)
-            generator = torch.Generator(device=device)
-            generator.manual_seed(args.seed)
-            step, last = 0, {}
+            observations = [store.load(i)["obs"] for i in store.indices()[:S]] if spec.obs_kind == "proprio" else []
+            run = new_run(model_config, config, spec, args.seed, device, observations)
+        model, model_config, config = run.model, run.model_config, run.config
+        adam, generator = run.optimizer, run.generator
+        step, last = run.step, dict(run.extra.get("last", {}))
         reward_const = float(np.mean([store.load(i)["reward"][1:].mean() for i in store.indices()[:S]]))
         sampler = SequenceSampler(store, config.batch, config.length, seed=args.seed)
 

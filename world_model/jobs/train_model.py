@@ -153,25 +153,20 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
     from data.sampler import SequenceSampler
     from world_model.checkpoint import (
         CheckpointError,
-        build_model,
         capture_rng,
         check_spec,
         read_checkpoint,
-        restore_rng,
         save_checkpoint,
         spec_of,
     )
     from world_model.presets import PRESETS
-    from world_model.rssm import RSSM
     from world_model.training import (
         BlockSeededBatches,
         NonFiniteLossError,
         evaluate,
-        make_adam,
-        observation_stats,
         train,
-        train_config_from_dict,
     )
+    from world_model.training_run import new_run, resume_run
 
     if args.device == "cuda" and not torch.cuda.is_available():
         raise UsageError("--device cuda: no CUDA device is available here; use --device cpu")
@@ -195,21 +190,13 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
     if payload is None:
         preset = args.preset or "cpu"
         seed = 0 if args.seed is None else args.seed
-        model_config, config = PRESETS[preset].model, PRESETS[preset].train
-        config = _cli.train_config_from_args(args, config)
+        config = _cli.train_config_from_args(args, PRESETS[preset].train)
         train_idx, val_idx = split(store.indices(), args.val_fraction)
-        _cli.seed_globals(seed)
-        model = RSSM.from_config(model_config, spec.obs_kind, spec.obs_shape, spec.action_dim)
         episodes = [store.load(i) for i in train_idx]
         reward_const = float(np.concatenate([ep["reward"] for ep in episodes]).mean())
-        if spec.obs_kind == "proprio":
-            mean, std = observation_stats([ep["obs"] for ep in episodes])
-            model.set_normalization(torch.from_numpy(mean), torch.from_numpy(std))
-        del episodes
-        model.to(device)
-        optimizer = make_adam(model, config)
-        generator = torch.Generator(device=device)
-        generator.manual_seed(seed)
+        observations = [ep["obs"] for ep in episodes] if spec.obs_kind == "proprio" else []
+        run = new_run(PRESETS[preset].model, config, spec, seed, device, observations)
+        del episodes, observations
         start, skipped, block, val_count = 0, 0, args.checkpoint_every, args.val_batches
         truncate_metrics(out / METRICS, 0)
     else:
@@ -227,18 +214,14 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
         missing = sorted(set(train_idx + val_idx) - set(store.indices()))
         if missing:
             raise UsageError(f"--data {args.data} lacks episodes {missing[:5]} the run in {out} was trained on")
-        model, model_config, _ = build_model(payload, ckpt)
-        config = _cli.train_config_from_args(args, train_config_from_dict(payload["train_config"]), resumed_from=out)
-        model.to(device)
-        optimizer = make_adam(model, config)
-        optimizer.load_state_dict(payload["optimizer"])
-        generator = torch.Generator(device=device)
-        restore_rng(payload["rng"], {"train": generator})
-        start, skipped, block, reward_const = payload["step"], extra["skipped"], extra["block"], extra["reward_const"]
+        run = resume_run(payload, ckpt, spec, device, lambda c: _cli.train_config_from_args(args, c, resumed_from=out))
+        config = run.config
+        start, skipped, block, reward_const = run.step, extra["skipped"], extra["block"], extra["reward_const"]
         val_count = extra["val_batches"]  # the run's own validation set, whatever --val-batches says now
         truncate_metrics(out / METRICS, start)
         del payload
 
+    model, model_config, optimizer, generator = run.model, run.model_config, run.optimizer, run.generator
     if args.on_nonfinite is not None:  # how to react, not what is learned: a resumed run may change it
         config = dataclasses.replace(config, on_nonfinite=args.on_nonfinite)
     H = config.openloop_horizon

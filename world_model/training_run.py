@@ -1,0 +1,74 @@
+"""The state a training job starts from: a new model, or a run resumed from its checkpoint.
+
+train-model and the online loop (``world_model.jobs``) both begin by either building a fresh RSSM
+(global RNGs seeded, proprio normalization from the given observations, Adam, the batch generator
+seeded) or restoring one from ``latest.pt`` (weights, Adam's state, the generator's state, the step);
+``new_run`` and ``resume_run`` are that one routine, so a resumed run continues bit for bit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from data.spec import TaskSpec
+from world_model.checkpoint import build_model, check_spec, restore_rng, spec_of
+from world_model.cli import seed_globals
+from world_model.rssm import RSSM, RSSMConfig
+from world_model.training import TrainConfig, make_adam, observation_stats, train_config_from_dict
+
+
+@dataclass
+class TrainingRun:
+    """What training continues from."""
+
+    model: RSSM
+    model_config: RSSMConfig
+    config: TrainConfig
+    optimizer: torch.optim.Adam
+    generator: torch.Generator
+    """The batch generator (its state is checkpointed as ``train``)."""
+    step: int
+    """Updates done."""
+    extra: dict[str, Any]
+    """The checkpoint's ``extra`` (empty for a new run)."""
+
+
+def new_run(model_config: RSSMConfig, config: TrainConfig, spec: TaskSpec, seed: int, device: torch.device,
+            observations: Sequence[np.ndarray] = ()) -> TrainingRun:  # fmt: skip
+    """A fresh RSSM for ``spec``: globals seeded by ``seed``, proprio normalization from ``observations``
+    (each ``[T_i, D]``), Adam, and the batch generator seeded by ``seed``."""
+    seed_globals(seed)
+    model = RSSM.from_config(model_config, spec.obs_kind, spec.obs_shape, spec.action_dim)
+    if spec.obs_kind == "proprio":
+        mean, std = observation_stats(list(observations))
+        model.set_normalization(torch.from_numpy(mean), torch.from_numpy(std))
+    model.to(device)
+    optimizer = make_adam(model, config)
+    generator = torch.Generator(device=device)
+    generator.manual_seed(seed)
+    return TrainingRun(model, model_config, config, optimizer, generator, 0, {})
+
+
+def resume_run(payload: dict[str, Any], ckpt: Path, spec: TaskSpec, device: torch.device,
+               overrides: Any = None) -> TrainingRun:  # fmt: skip
+    """The run in checkpoint ``payload`` (read from ``ckpt``), checked to be for ``spec``'s task and
+    observations (``CheckpointError`` otherwise). ``overrides(saved TrainConfig) -> TrainConfig`` checks
+    the flags given on resume against the run's (``cli.train_config_from_args``)."""
+    check_spec(spec_of(payload, ckpt), ckpt, spec.task, spec.obs_shape)
+    model, model_config, _ = build_model(payload, ckpt)
+    config = train_config_from_dict(payload["train_config"])
+    if overrides is not None:
+        config = overrides(config)
+    model.to(device)
+    optimizer = make_adam(model, config)
+    optimizer.load_state_dict(payload["optimizer"])
+    generator = torch.Generator(device=device)
+    restore_rng(payload["rng"], {"train": generator})
+    return TrainingRun(model, model_config, config, optimizer, generator, int(payload["step"]),
+                       dict(payload.get("extra") or {}))  # fmt: skip
