@@ -20,10 +20,10 @@ from pathlib import Path
 CHILD = """
 import json, sys, time, torch
 torch.set_num_threads(1)
-from world_model import ckernels
-from world_model.evaluators import LatentEvaluator
+from world_model.learned import ckernels
+from world_model.learned.evaluators import LatentEvaluator
 from world_model.presets import PRESETS
-from world_model.rssm import RSSM
+from world_model.learned.rssm import RSSM
 torch.manual_seed(0)
 model = RSSM.from_config(PRESETS["planet"].model, "proprio", (5,), 1).eval()
 ev = LatentEvaluator(model, model.initial_state(1), 12, particles=1, seed=0)
@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=5, help="timed evaluations per process (default 5)")
     p.add_argument("--repeats", type=int, default=3, help="processes per path and size, alternating (default 3)")
     args = p.parse_args(argv)
-    from world_model import ckernels
+    from world_model.learned import ckernels
 
     result: dict = {"command": "python benchmarks/c_vs_eager.py " + " ".join(argv or sys.argv[1:]),
                     "cpu": ckernels.cpu_model(), "cpu_flags": ckernels.simd_flags(),

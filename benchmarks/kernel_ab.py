@@ -1,7 +1,7 @@
-"""A/B timing of builds of world_model/kernels.c on the PlaNet planning problem (a developer's tool).
+"""A/B timing of builds of world_model/learned/kernels.c on the PlaNet planning problem (a developer's tool).
 
-    python benchmarks/kernel_ab.py HEAD~1 world_model/kernels.c      # a git revision against the working copy
-    python benchmarks/kernel_ab.py --profile world_model/kernels.c   # TSC cycles per stage of a step
+    python benchmarks/kernel_ab.py HEAD~1 world_model/learned/kernels.c      # a git revision against the working copy
+    python benchmarks/kernel_ab.py --profile world_model/learned/kernels.c   # TSC cycles per stage of a step
 
 Each source (a file, or a git revision whose kernels.c is taken) is built with the flags the project uses
 (``ckernels.flags()``) and loaded side by side in this process; one evaluation of the population (N rows,
@@ -28,8 +28,8 @@ from pathlib import Path
 
 import torch
 
-from world_model import ckernels, fast
-from world_model import planner_bench as pb
+from world_model.bench import planner_bench as pb
+from world_model.learned import ckernels, fast
 
 STAGES = ("gru_input", "gru", "prior_1", "prior_2+sample") + tuple(f"head_{i}" for i in range(ckernels.MAX_HEAD))
 
@@ -40,10 +40,11 @@ def source_text(spec: str) -> bytes:
     if path.is_file():
         return path.read_bytes()
     root = Path(__file__).resolve().parents[1]
-    proc = subprocess.run(["git", "-C", str(root), "show", f"{spec}:world_model/kernels.c"], capture_output=True)
-    if proc.returncode != 0:
-        raise SystemExit(f"kernel_ab: {spec!r} is neither a file nor a git revision with world_model/kernels.c")
-    return proc.stdout
+    for where in ("world_model/learned/kernels.c", "world_model/kernels.c"):  # its place since session 5, before
+        proc = subprocess.run(["git", "-C", str(root), "show", f"{spec}:{where}"], capture_output=True)
+        if proc.returncode == 0:
+            return proc.stdout
+    raise SystemExit(f"kernel_ab: {spec!r} is neither a file nor a git revision with world_model/learned/kernels.c")
 
 
 def build(text: bytes, out_dir: Path, i: int, profile: bool) -> ctypes.CDLL:

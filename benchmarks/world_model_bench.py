@@ -65,9 +65,9 @@ def training_speed(data: Path, preset: str, threads: int, steps: int) -> float:
 
     from data.sampler import SequenceSampler
     from data.store import EpisodeStore
+    from world_model.learned.rssm import RSSM
+    from world_model.learned.training import make_adam, observation_stats, train_step
     from world_model.presets import PRESETS
-    from world_model.rssm import RSSM
-    from world_model.training import make_adam, observation_stats, train_step
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)

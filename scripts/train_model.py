@@ -1,4 +1,4 @@
-"""Train the PlaNet-style RSSM world model on a dataset folder (see world_model/training.py).
+"""Train the PlaNet-style RSSM world model on a dataset folder (see world_model/learned/training.py).
 
 The job is ``world_model.jobs.train_model`` (its flags: ``--help``); this file only runs it.
 """

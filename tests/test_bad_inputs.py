@@ -212,9 +212,9 @@ def build_inputs(root: Path) -> dict[str, str]:
     from data.collect import episode_seeds, random_policy, run_episode
     from data.envs import make_env
     from data.store import DatasetMeta, EpisodeStore
-    from world_model.checkpoint import save_checkpoint
+    from world_model.learned.checkpoint import save_checkpoint
+    from world_model.learned.rssm import RSSM
     from world_model.presets import PRESETS
-    from world_model.rssm import RSSM
 
     def collect(path: Path, task: str, n: int, steps: int, pixels: bool = False) -> EpisodeStore:
         env = make_env(task, episode_steps=steps, pixels=pixels)

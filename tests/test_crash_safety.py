@@ -34,7 +34,7 @@ import torch
 from conftest import ROOT
 
 from data.store import EpisodeStore
-from world_model.checkpoint import load_model, read_checkpoint
+from world_model.learned.checkpoint import load_model, read_checkpoint
 
 CARTPOLE = ["--task", "cartpole-swingup"]
 

@@ -14,10 +14,10 @@ from conftest import ROOT, one_line_error, run_script
 from torch import Tensor, nn
 
 import planner
-from world_model import ckernels, fast
-from world_model import planner_bench as pb
-from world_model.evaluators import LatentEvaluator
-from world_model.rssm import RSSM, LatentState
+from world_model.bench import planner_bench as pb
+from world_model.learned import ckernels, fast
+from world_model.learned.evaluators import LatentEvaluator
+from world_model.learned.rssm import RSSM, LatentState
 
 H, A = 5, 2
 

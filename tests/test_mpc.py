@@ -7,7 +7,7 @@ import torch
 
 import planner
 from planner import MPC
-from world_model.toy import LinearQuadratic, PointMass
+from world_model.toy.worlds import LinearQuadratic, PointMass
 
 H = 10
 

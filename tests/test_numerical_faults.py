@@ -124,9 +124,9 @@ def test_every_optimizer_executes_finite_plans_when_returns_are_partly_nonfinite
 
 def test_latent_agent_with_a_diverged_model_acts_finitely() -> None:
     """A model whose reward head went NaN (as after a diverged update): the agent still returns finite actions."""
-    from world_model.agent import LatentAgent
+    from world_model.agents.agent import LatentAgent
+    from world_model.learned.rssm import RSSM
     from world_model.presets import PRESETS
-    from world_model.rssm import RSSM
 
     torch.manual_seed(0)
     model = RSSM.from_config(PRESETS["tiny"].model, "proprio", (5,), 1).eval()
@@ -183,7 +183,7 @@ def test_nonfinite_loss_stops_keeps_the_checkpoint_and_skip_counts(tmp_path: Pat
     assert "non-finite loss at step 11 (loss=inf" in line or "non-finite loss at step 11 (loss=nan" in line, line
     assert f"kept the last good checkpoint {out / 'latest.pt'} (step 10)" in line and "--on-nonfinite skip" in line
     assert (out / "latest.pt").read_bytes() == good  # untouched, and it still loads
-    from world_model.checkpoint import load_model
+    from world_model.learned.checkpoint import load_model
 
     model, _ = load_model(out)
     assert all(torch.isfinite(p).all() for p in model.parameters())

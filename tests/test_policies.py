@@ -11,18 +11,17 @@ import torch
 
 from planner import make_optimizer, optimize
 from planner.policies import LinearPolicy, MLPPolicy, make_policy
-from world_model.policy_eval import (
+from world_model.agents.policy_eval import (
     LatentPolicyEvaluator,
     SimulatorPolicyEvaluator,
     ToyPolicyEvaluator,
-    batch_observation,
     filter_starts,
-    flat_observation,
 )
+from world_model.learned.rssm import RSSM
 from world_model.policy_files import PolicyError, load_policy, save_policy
-from world_model.rssm import RSSM
-from world_model.sim_rewards import StateBatch
-from world_model.toy import LinearQuadratic, PointMass
+from world_model.sim.observations import batch_observation, flat_observation
+from world_model.sim.rewards import StateBatch
+from world_model.toy.worlds import LinearQuadratic, PointMass
 
 torch.set_num_threads(1)
 

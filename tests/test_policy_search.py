@@ -75,9 +75,9 @@ def test_searched_linear_policy_beats_the_zero_policy(tmp_path: Path) -> None:
 def random_model(tiny_dataset: Path, tmp_path: Path) -> Path:
     """An untrained tiny RSSM checkpoint for ``tiny_dataset`` (naming it as its data), in train-model's format."""
     from data.store import EpisodeStore
-    from world_model.checkpoint import save_checkpoint
+    from world_model.learned.checkpoint import save_checkpoint
+    from world_model.learned.rssm import RSSM
     from world_model.presets import PRESETS
-    from world_model.rssm import RSSM
 
     spec = EpisodeStore.open(tiny_dataset).meta.spec
     config = PRESETS["tiny"].model

@@ -112,7 +112,7 @@ def test_run_budget_counts_the_first_hit_of_the_best_so_far(race_module) -> None
 
 
 def test_race_callback_sees_every_told_batch(race_module) -> None:  # noqa: ANN001
-    from world_model.terrains import TERRAINS
+    from world_model.toy.terrains import TERRAINS
 
     calls = []
     result = race_module.race(TERRAINS["bowl"], ["cem", "nelder-mead"], seeds=2, budget=120,

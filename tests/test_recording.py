@@ -250,7 +250,8 @@ def test_train_and_race(tmp_path: Path) -> None:
 def test_off_writes_nothing_and_never_imports_rerun(tmp_path: Path) -> None:
     code = f"""
 import sys
-from world_model import cli as _cli, recording as _recording
+from world_model import cli as _cli
+from world_model import recording as _recording
 import planner, torch
 from pathlib import Path
 p = _cli.ArgumentParser(); _recording.add_rerun_args(p)

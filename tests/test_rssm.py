@@ -9,9 +9,9 @@ import torch
 from data.collect import random_policy, run_episode
 from data.envs import make_env
 from planner.protocols import Evaluator, RolloutEvaluator
-from world_model.evaluators import LatentEvaluator
-from world_model.networks import postprocess_pixels, preprocess_pixels
-from world_model.rssm import RSSM, Gaussian, LatentState, kl_divergence
+from world_model.learned.evaluators import LatentEvaluator
+from world_model.learned.networks import postprocess_pixels, preprocess_pixels
+from world_model.learned.rssm import RSSM, Gaussian, LatentState, kl_divergence
 
 H, D, S = 6, 16, 4
 

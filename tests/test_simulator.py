@@ -8,8 +8,8 @@ import torch
 
 from data.envs import make_env
 from planner.protocols import RolloutEvaluator
-from world_model.sim_rewards import StateBatch, batch_reward, body_frames
-from world_model.simulator import SimulatorEvaluator
+from world_model.sim.rewards import StateBatch, batch_reward, body_frames
+from world_model.sim.simulator import SimulatorEvaluator
 
 SIX = ["cartpole-swingup", "reacher-easy", "cheetah-run", "finger-spin", "ball_in_cup-catch", "walker-walk"]
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from world_model.terrains import TERRAINS, TRAPS_PIECES, make_terrain
-from world_model.toy import LinearQuadratic, PointMass
+from world_model.toy.terrains import TERRAINS, TRAPS_PIECES, make_terrain
+from world_model.toy.worlds import LinearQuadratic, PointMass
 
 D = torch.float64
 

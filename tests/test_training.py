@@ -15,10 +15,10 @@ from data.collect import episode_seeds, random_policy, run_episode
 from data.envs import make_env
 from data.sampler import SequenceSampler
 from data.store import DatasetMeta, EpisodeStore
-from world_model.checkpoint import CheckpointError, load_model, read_checkpoint, save_checkpoint
-from world_model.evaluators import LatentEvaluator
-from world_model.rssm import RSSM, RSSMConfig
-from world_model.training import (
+from world_model.learned.checkpoint import CheckpointError, load_model, read_checkpoint, save_checkpoint
+from world_model.learned.evaluators import LatentEvaluator
+from world_model.learned.rssm import RSSM, RSSMConfig
+from world_model.learned.training import (
     BlockSeededBatches,
     NonFiniteLossError,
     TrainConfig,
@@ -209,8 +209,8 @@ def _gaussians() -> tuple[Tensor, Tensor, Tensor, Tensor]:
 
 
 def _kl_grads(config: TrainConfig) -> tuple[float, Tensor, Tensor]:
-    from world_model.rssm import Gaussian
-    from world_model.training import kl_term
+    from world_model.learned.rssm import Gaussian
+    from world_model.learned.training import kl_term
 
     qm, pm, qs, ps = _gaussians()
     q, p = Gaussian(qm, qs), Gaussian(pm, ps)
@@ -220,7 +220,7 @@ def _kl_grads(config: TrainConfig) -> tuple[float, Tensor, Tensor]:
 
 
 def test_kl_balance_half_is_planets_clamped_kl_and_alpha_splits_the_gradient() -> None:
-    from world_model.rssm import Gaussian, kl_divergence
+    from world_model.learned.rssm import Gaussian, kl_divergence
 
     value, gq, gp = _kl_grads(TrainConfig(free_nats=0.0, kl_balance=0.5))
     qm, pm, qs, ps = _gaussians()

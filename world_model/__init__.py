@@ -1,11 +1,11 @@
-"""world_model — the models the planner searches in, each an ``planner.Evaluator``.
+"""world_model — the models the planner searches in, each a ``planner.Evaluator``, and the jobs that use them.
 
-A PlaNet-style RSSM (GRU deterministic state + Gaussian stochastic state, encoder, decoder,
-reward head) trained on stored trajectories, whose latent evaluator imagines N candidate futures
-in one batch (``fast``: the whole imagination as fused matmul kernels in ``kernels.c``, built on first
-use by ``ckernels``, with a plain-torch fallback); MuJoCo itself as a ground-truth evaluator; and
-analytic toy worlds (LQR, point mass) with known optima for tests; what the scripts share (``cli``:
-errors, exit codes, atomic files; ``recording``: rerun, imported there only; ``presets``: the one preset
-table); and ``jobs``, every entry point as an importable ``parse_args``/``main``. Imports ``planner`` (the
-protocol it implements) and ``data`` (the jobs' environments and episode store).
+Sorted by kind of model: ``learned`` (the PlaNet-style RSSM, its training, checkpoints and the latent
+evaluator with its fused C imagination), ``sim`` (MuJoCo itself as a model, with per-task vectorized
+rewards and observations), ``toy`` (analytic worlds with known optima, the race terrains). Beside
+them: ``agents`` (what acts in an environment through a model; policy evaluators), ``bench`` (the
+planner benchmark's pieces), ``jobs`` (every entry point as an importable ``parse_args``/``main``),
+``presets`` (the one preset table), ``policy_files``, ``cli`` (what the jobs share) and ``recording``
+(rerun, imported there only). Imports ``planner`` (the protocol it implements) and ``data`` (the
+jobs' environments and episode store).
 """

@@ -283,12 +283,12 @@ def dataset_error(e: Exception, root: Path, flag: str = "--data") -> UsageError 
 
 
 def checkpoint_error(e: Exception, path: Path | str, flag: str = "--model") -> UsageError | RunError:
-    """Sort a ``world_model.checkpoint.CheckpointError`` for the checkpoint the user named with ``flag``.
+    """Sort a ``world_model.learned.checkpoint.CheckpointError`` for the checkpoint the user named with ``flag``.
 
     No checkpoint there, another kind of file, or a model for another task or observation shape is a
     usage error; a checkpoint file that is there but cannot be read (truncated, corrupt) is a run error.
     """
-    from world_model.checkpoint import checkpoint_path
+    from world_model.learned.checkpoint import checkpoint_path
 
     damaged = checkpoint_path(path).is_file() and any(
         s in str(e) for s in ("unreadable or corrupt", "does not describe a valid RSSM", "has no valid spec")

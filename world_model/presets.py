@@ -1,8 +1,8 @@
 """The project's one preset table: a name gives the planner's budget, the model's sizes and the training.
 
     PRESETS["cpu"].planner    planner.presets.PlannerPreset  (H, N, K, I, warm start)
-    PRESETS["cpu"].model      world_model.rssm.RSSMConfig
-    PRESETS["cpu"].train      world_model.training.TrainConfig
+    PRESETS["cpu"].model      world_model.learned.rssm.RSSMConfig
+    PRESETS["cpu"].train      world_model.learned.training.TrainConfig
 
 * ``planet`` — PlaNet's (Hafner et al. 2019): CEM over H=12 with N=1000, K=100, I=10 and no warm start
   (120k imagined transitions per decision); GRU 200, stochastic 30, hidden 200; batch 50 × length 50,
@@ -25,8 +25,8 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from planner.presets import PlannerPreset
-    from world_model.rssm import RSSMConfig
-    from world_model.training import TrainConfig
+    from world_model.learned.rssm import RSSMConfig
+    from world_model.learned.training import TrainConfig
 
 #: The names, importable without torch (the scripts' ``--preset`` choices, checked before heavy imports).
 PRESET_NAMES = ("planet", "cpu", "tiny")
@@ -46,8 +46,8 @@ class Preset:
 
 def _table() -> dict[str, Preset]:
     from planner.presets import PlannerPreset
-    from world_model.rssm import RSSMConfig
-    from world_model.training import TrainConfig
+    from world_model.learned.rssm import RSSMConfig
+    from world_model.learned.training import TrainConfig
 
     planet_model = RSSMConfig(deter=200, stoch=30, hidden=200, layers=2, embed=200, depth=32)
     table = {

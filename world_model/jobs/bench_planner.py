@@ -52,9 +52,9 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     from tqdm import tqdm
 
-    from world_model import ckernels, fast
-    from world_model import planner_bench as pb
-    from world_model.fast import DEFAULT_CHUNK
+    from world_model.bench import planner_bench as pb
+    from world_model.learned import ckernels, fast
+    from world_model.learned.fast import DEFAULT_CHUNK
 
     if args.device == "cuda" and not torch.cuda.is_available():
         raise _cli.UsageError("--device cuda: no CUDA device is available here (use --device cpu)")

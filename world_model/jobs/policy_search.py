@@ -147,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     options = optimizer_options(args)
     model = spec = data = store = None
     if args.model != "sim":
-        from world_model.checkpoint import CheckpointError, load_model, read_checkpoint
+        from world_model.learned.checkpoint import CheckpointError, load_model, read_checkpoint
 
         try:
             model, spec = load_model(args.model)
@@ -187,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
 
     starts_info: list[Any]
     if model is None:
-        from world_model.policy_eval import SimulatorPolicyEvaluator
+        from world_model.agents.policy_eval import SimulatorPolicyEvaluator
 
         starts = []
         for i in range(args.rollouts):
@@ -197,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
                                                            discount=args.discount, nthread=args.threads)  # fmt: skip
         starts_info = [base + 100_000 + i for i in range(args.rollouts)]
     else:
-        from world_model.policy_eval import LatentPolicyEvaluator
+        from world_model.agents.policy_eval import LatentPolicyEvaluator
 
         beliefs, starts_info = _latent_starts(model, store, args.rollouts, base + 300_000)
         evaluator = LatentPolicyEvaluator(model, policy, beliefs, horizon, discount=args.discount, seed=args.seed)
@@ -311,8 +311,8 @@ def _latent_starts(model: Any, store: Any, m: int, seed: int) -> tuple[Any, list
     import torch
 
     from data.store import DatasetError
-    from world_model.policy_eval import filter_starts
-    from world_model.rssm import LatentState
+    from world_model.agents.policy_eval import filter_starts
+    from world_model.learned.rssm import LatentState
 
     rng = np.random.default_rng(seed)
     indices = store.indices()

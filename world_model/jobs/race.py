@@ -11,7 +11,7 @@ lies within the terrain's success radius of the global optimum), how many runs' 
 ever got there, the median evaluations until it first did (over those runs; "—" if none), and
 the mean return of the final solution.
 
-``--lqr`` instead plans an H-step action sequence for the LQR toy (``world_model.toy``) from
+``--lqr`` instead plans an H-step action sequence for the LQR toy (``world_model.toy.worlds``) from
 each seed's start state and reports the evaluations each optimizer's best-so-far needs to come
 within 5% of the Riccati optimum's cost.
 
@@ -39,7 +39,7 @@ if TYPE_CHECKING:
     from tqdm import tqdm
 
     import planner
-    from world_model.terrains import Terrain
+    from world_model.toy.terrains import Terrain
 
 #: Options per optimizer for the 2-D race. Small populations suit two dimensions: the Gaussian
 #: and population methods get 50 candidates (10 elites) or 20 (ES pairs) so a 2000-evaluation
@@ -188,7 +188,7 @@ def lqr_race(names: list[str], seeds: int, budget: int, horizon: int, tolerance:
              progress: tqdm | None = None) -> dict[str, Any]:
     """Evaluations each optimizer's best-so-far needs to come within ``tolerance`` of the LQR optimum's cost."""
     import planner
-    from world_model.toy import LinearQuadratic
+    from world_model.toy.worlds import LinearQuadratic
 
     world = LinearQuadratic()
     runs: list[dict[str, Any]] = []
@@ -245,7 +245,7 @@ def lqr_table(result: dict[str, Any], seeds: int) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = _cli.ArgumentParser(prog="race.py", description=__doc__.splitlines()[0])
-    parser.add_argument("--terrain", default="all", help="one of world_model.terrains' (bowl, traps, ...), or all "
+    parser.add_argument("--terrain", default="all", help="one of world_model.toy.terrains' (bowl, traps, ...), or all "
                         "(default)")
     parser.add_argument("--seeds", type=_cli.positive_int, default=10, help="seeds per optimizer (default 10)")
     parser.add_argument("--budget", type=_cli.positive_int, default=None,
@@ -262,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
     import planner
-    from world_model.terrains import TERRAINS
+    from world_model.toy.terrains import TERRAINS
 
     # Batches here are tiny: intra-op threads only add synchronization (a reduction over 5 numbers
     # took ~3 ms with 2 threads on the project's machines, 16 µs with one).

@@ -132,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         raise UsageError("--device cuda: no CUDA device is available here; use --device cpu")
     model = spec = None
     if args.model != "sim":
-        from world_model.checkpoint import CheckpointError, load_model
+        from world_model.learned.checkpoint import CheckpointError, load_model
 
         try:
             model, spec = load_model(args.model, expect_task=None, device=args.device)
@@ -151,14 +151,14 @@ def main(argv: list[str] | None = None) -> int:
         )
     mpc, settings = build_planner(args, tuple(env.action_shape), env.action_low, env.action_high)
 
-    from world_model.agent import LatentAgent, SimulatorAgent
+    from world_model.agents.agent import LatentAgent, SimulatorAgent
 
     # --threads bounds MuJoCo's rollout threads too (default 2 when torch picks its own count).
     agent = (SimulatorAgent(env, mpc, repeat, nthread=args.threads or 2) if model is None
              else LatentAgent(model, mpc, particles=args.particles, seed=args.seed))
     rollout_threads = agent.evaluator.nthread if model is None else None
     if args.policy is not None or args.policy_prior is not None:
-        from world_model.policy_eval import apply_policy_flags
+        from world_model.agents.policy_eval import apply_policy_flags
 
         flag = "--policy" if args.policy is not None else "--policy-prior"
         try:

@@ -112,22 +112,22 @@ def main(argv: list[str] | None = None) -> int:
     from planner import make_optimizer
     from planner.mpc import MPC
     from planner.presets import options_for
-    from world_model.agent import LatentAgent
-    from world_model.checkpoint import (
+    from world_model.agents.agent import LatentAgent
+    from world_model.learned.checkpoint import (
         CheckpointError,
         capture_rng,
         check_spec,
         read_checkpoint,
         save_checkpoint,
     )
-    from world_model.presets import PRESETS
-    from world_model.training import (
+    from world_model.learned.training import (
         BlockSeededBatches,
         NonFiniteLossError,
         evaluate,
         train,
     )
-    from world_model.training_run import new_run, resume_run
+    from world_model.learned.training_run import new_run, resume_run
+    from world_model.presets import PRESETS
 
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -1,4 +1,4 @@
-"""Train the PlaNet-style RSSM world model on a dataset folder (see world_model/training.py).
+"""Train the PlaNet-style RSSM world model on a dataset folder (see world_model/learned/training.py).
 
     python scripts/train_model.py --data data/cartpole --out runs/model --steps 5000
     python scripts/train_model.py --data data/cartpole --out runs/model --steps 8000 --resume
@@ -151,7 +151,7 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
     from tqdm import tqdm
 
     from data.sampler import SequenceSampler
-    from world_model.checkpoint import (
+    from world_model.learned.checkpoint import (
         CheckpointError,
         capture_rng,
         check_spec,
@@ -159,14 +159,14 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
         save_checkpoint,
         spec_of,
     )
-    from world_model.presets import PRESETS
-    from world_model.training import (
+    from world_model.learned.training import (
         BlockSeededBatches,
         NonFiniteLossError,
         evaluate,
         train,
     )
-    from world_model.training_run import new_run, resume_run
+    from world_model.learned.training_run import new_run, resume_run
+    from world_model.presets import PRESETS
 
     if args.device == "cuda" and not torch.cuda.is_available():
         raise UsageError("--device cuda: no CUDA device is available here; use --device cpu")

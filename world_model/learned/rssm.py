@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from world_model.networks import (
+from world_model.learned.networks import (
     ConvDecoder,
     ConvEncoder,
     MLPDecoder,

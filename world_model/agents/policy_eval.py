@@ -9,14 +9,14 @@ per-step mean rewards ``[N, T]`` and the standard error ``[N]`` (None when m = 1
 
 Three back ends, each a ``PolicyEvaluator``:
 
-* ``ToyPolicyEvaluator`` — a ``world_model.toy`` world (LQR, point mass), exact rollouts in torch
+* ``ToyPolicyEvaluator`` — a ``world_model.toy.worlds`` world (LQR, point mass), exact rollouts in torch
   float64; the policy observes the state itself; optional Gaussian process noise.
 * ``SimulatorPolicyEvaluator`` — MuJoCo itself: all N·m rollouts advance together one decision at
   a time through ``mujoco.rollout`` (open loop within a decision, closed loop across decisions);
   the dm-control observation of every state is computed vectorized for the PlaNet tasks (cartpole,
-  reacher, cheetah, ball_in_cup, walker, pendulum; see ``OBSERVATIONS``) or, for other tasks (e.g.
+  reacher, cheetah, ball_in_cup, walker, pendulum; see ``world_model.sim.observations``) or, for other tasks (e.g.
   finger, whose touch sensors need contacts), exactly but slowly by setting each state in a scratch
-  physics and calling the task's ``get_observation``. Rewards come from ``sim_rewards`` (or
+  physics and calling the task's ``get_observation``. Rewards come from ``world_model.sim.rewards`` (or
   ``get_reward`` on the scratch physics). Between decisions MuJoCo's solver warm start restarts
   from zero (the rolled-out state holds no ``qacc_warmstart``), so tasks with constraints match
   ``env.step`` to solver tolerance rather than bit for bit; constraint-free ones match exactly.
@@ -45,9 +45,10 @@ from torch import Tensor
 
 from planner.policies import Policy, discount_weights
 from planner.protocols import Rollout, batch_dims
-from world_model.rssm import RSSM, LatentState
-from world_model.sim_rewards import BatchReward, StateBatch, batch_reward, supports_kinematics
-from world_model.toy import ToyWorld
+from world_model.learned.rssm import RSSM, LatentState
+from world_model.sim.observations import batch_observation, flat_observation
+from world_model.sim.rewards import BatchReward, StateBatch, batch_reward
+from world_model.toy.worlds import ToyWorld
 
 _FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS
 
@@ -236,61 +237,6 @@ class LatentPolicyEvaluator(PolicyEvaluator):
 
 
 # ---------------------------------------------------------------------- MuJoCo
-def _obs_cartpole(s: StateBatch) -> np.ndarray:
-    xmat = s.frames()[1][:, 2:]  # every pole
-    angles = np.stack([xmat[:, :, 2, 2], xmat[:, :, 0, 2]], -1).reshape(len(s.qpos), -1)  # zz, xz per pole
-    return np.concatenate([s.joint_qpos("slider")[:, None], angles, s.qvel], 1)
-
-
-def _obs_reacher(s: StateBatch) -> np.ndarray:
-    to_target = s.geom_xpos("target")[:, :2] - s.geom_xpos("finger")[:, :2]
-    return np.concatenate([s.qpos, to_target, s.qvel], 1)
-
-
-def _obs_cheetah(s: StateBatch) -> np.ndarray:
-    return np.concatenate([s.qpos[:, 1:], s.qvel], 1)
-
-
-def _obs_ball_in_cup(s: StateBatch) -> np.ndarray:
-    return np.concatenate([s.qpos, s.qvel], 1)
-
-
-def _obs_walker(s: StateBatch) -> np.ndarray:
-    xmat = s.frames()[1][:, 1:]
-    orient = np.stack([xmat[:, :, 0, 0], xmat[:, :, 0, 2]], -1).reshape(len(s.qpos), -1)  # xx, xz per body
-    return np.concatenate([orient, s.xpos("torso")[:, 2:3], s.qvel], 1)
-
-
-def _obs_pendulum(s: StateBatch) -> np.ndarray:
-    pole = s.xmat("pole")
-    return np.concatenate([pole[:, 2, 2:3], pole[:, 0, 2:3], s.qvel[:, :1]], 1)
-
-
-#: Vectorized dm-control observations (flattened in the task's key order, as ``data.envs`` flattens
-#: them) by task class; each mirrors its ``get_observation`` from qpos/qvel and kinematics alone.
-OBSERVATIONS: dict[str, Callable[[StateBatch], np.ndarray]] = {
-    "dm_control.suite.cartpole.Balance": _obs_cartpole,
-    "dm_control.suite.reacher.Reacher": _obs_reacher,
-    "dm_control.suite.cheetah.Cheetah": _obs_cheetah,
-    "dm_control.suite.ball_in_cup.BallInCup": _obs_ball_in_cup,
-    "dm_control.suite.walker.PlanarWalker": _obs_walker,
-    "dm_control.suite.pendulum.SwingUp": _obs_pendulum,
-}
-
-
-def batch_observation(task: Any, model: mujoco.MjModel) -> Callable[[StateBatch], np.ndarray] | None:
-    """The vectorized observation of ``task`` on ``model``, or None (use ``get_observation`` per state)."""
-    cls = type(task)
-    fn = OBSERVATIONS.get(f"{cls.__module__}.{cls.__qualname__}")
-    return fn if fn is not None and supports_kinematics(model) else None
-
-
-def flat_observation(task: Any, physics: Any) -> np.ndarray:
-    """``task.get_observation(physics)`` flattened and concatenated in key order (float64)."""
-    obs = task.get_observation(physics)
-    return np.concatenate([np.asarray(v, dtype=np.float64).ravel() for v in obs.values()])
-
-
 class SimulatorPolicyEvaluator(PolicyEvaluator):
     """Policies rolled out closed loop in MuJoCo from the states of ``starts`` (m dm-control physics).
 
@@ -610,7 +556,6 @@ def apply_policy_flags(agent: Any, mpc: Any, env: Any, model: RSSM | None, *, po
 
 
 __all__ = [
-    "OBSERVATIONS",
     "LatentPolicyEvaluator",
     "PolicyController",
     "PolicyEvaluator",
@@ -618,10 +563,8 @@ __all__ = [
     "ToyPolicyEvaluator",
     "apply_policy_flags",
     "attach_policy_prior",
-    "batch_observation",
     "check_policy_fits",
     "filter_starts",
-    "flat_observation",
     "latent_prior",
     "simulator_prior",
 ]

@@ -4,7 +4,7 @@ Every contender solves the same planning problem, PlaNet's CEM through an RSSM f
 sample N action sequences of H steps from N(μ, σ²) clipped to [-1, 1], imagine them, refit μ, σ to the
 top K by predicted return, I times, return the first action of the final mean.
 
-* ``ours``: ``planner.MPC`` + CEM + ``LatentEvaluator`` on the fast path (``world_model.fast``: its C path
+* ``ours``: ``planner.MPC`` + CEM + ``LatentEvaluator`` on the fast path (``world_model.learned.fast``: its C path
   where kernels.c builds);
 * ``unfused``: the same planner with ``LatentEvaluator(fast=False)`` (``RSSM.imagine`` then one reward
   call) and ``eager``: the fast path in torch ops (fused weights, row chunks, no C), to show what each
@@ -34,9 +34,9 @@ from torch import Tensor, nn
 
 import planner
 from planner.mpc import MPC
-from world_model.evaluators import LatentEvaluator
-from world_model.fast import DEFAULT_CHUNK
-from world_model.rssm import RSSM, LatentState
+from world_model.learned.evaluators import LatentEvaluator
+from world_model.learned.fast import DEFAULT_CHUNK
+from world_model.learned.rssm import RSSM, LatentState
 
 CLOCKS = ("wall", "cpu")
 K = TypeVar("K")

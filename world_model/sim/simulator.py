@@ -6,7 +6,7 @@ Each decision, :meth:`SimulatorEvaluator.capture` snapshots the environment's fu
 multithreaded ``rollout`` module, reproducing dm-control's ``Environment.step``: each action is
 clipped to the action bounds, set as ``data.ctrl`` (the base ``Task.before_step``) and held for
 ``action_repeat`` control steps of ``n_sub_steps`` physics steps each. The reward of every control
-step comes from the task's own formula, vectorized over the batch where :mod:`world_model.sim_rewards`
+step comes from the task's own formula, vectorized over the batch where :mod:`world_model.sim.rewards`
 has it, else from ``task.get_reward`` state by state on a scratch physics that shares the model.
 
 Timing of one candidate ``[H, A]`` (``r`` = action repeat, ``s`` = n_sub_steps)::
@@ -34,7 +34,7 @@ import torch
 from torch import Tensor
 
 from planner.protocols import Rollout, batch_dims
-from world_model.sim_rewards import BatchReward, StateBatch, batch_reward
+from world_model.sim.rewards import BatchReward, StateBatch, batch_reward
 
 _FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS
 RewardPath = Literal["vectorized", "python", "auto"]

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from world_model.rssm import RSSM, Gaussian, kl_divergence
+from world_model.learned.rssm import RSSM, Gaussian, kl_divergence
 
 NONFINITE_POLICIES = ("stop", "skip")
 FREE_NATS_MODES = ("step", "mean")

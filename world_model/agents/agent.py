@@ -19,9 +19,9 @@ import numpy as np
 import torch
 
 from planner.mpc import MPC, Callback
-from world_model.evaluators import LatentEvaluator
-from world_model.rssm import RSSM, LatentState
-from world_model.simulator import SimulatorEvaluator
+from world_model.learned.evaluators import LatentEvaluator
+from world_model.learned.rssm import RSSM, LatentState
+from world_model.sim.simulator import SimulatorEvaluator
 
 
 class LatentAgent:

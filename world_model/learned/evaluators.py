@@ -9,7 +9,7 @@ return is the Monte Carlo mean Û = (1/m) Σ R⁽ⁱ⁾, standard error σ/√m 
 
 The belief is data: build a new evaluator per decision, or assign ``evaluator.state``.
 
-By default the rollouts take the fast path (``world_model.fast``: fused weights, row chunks, the
+By default the rollouts take the fast path (``world_model.learned.fast``: fused weights, row chunks, the
 same noise and the same returns up to float rounding); ``fast=False`` uses ``RSSM.imagine`` and
 ``RSSM.reward`` as written, and models whose layers the fast path does not know fall back to it.
 """
@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 from planner.protocols import Rollout, batch_dims
-from world_model.fast import (
+from world_model.learned.fast import (
     DEFAULT_CHUNK,
     UnsupportedModel,
     draw_noise,
@@ -30,7 +30,7 @@ from world_model.fast import (
     imagine_rewards,
     noise_buffer,
 )
-from world_model.rssm import RSSM, LatentState
+from world_model.learned.rssm import RSSM, LatentState
 
 
 class LatentEvaluator:
@@ -44,9 +44,9 @@ class LatentEvaluator:
         discount: γ; the return is Σ_t γ^t r̂_{t+1}.
         sample: sample the prior's stochastic state (PlaNet); False follows its mean (needs m = 1).
         seed: seeds the evaluator's own generator for the sampling noise.
-        fast: imagine with ``world_model.fast`` (same results up to float rounding); False: ``RSSM.imagine``.
+        fast: imagine with ``world_model.learned.fast`` (same results up to float rounding); False: ``RSSM.imagine``.
         chunk: rows imagined at a time on the fast path's eager (torch) path (None: all at once).
-        kernels: the fast path's C path on the CPU (``world_model.ckernels``): None when it builds here,
+        kernels: the fast path's C path on the CPU (``world_model.learned.ckernels``): None when it builds here,
             False never (eager torch).
     """
 

@@ -29,8 +29,8 @@ import torch
 
 from data import atomic
 from data.spec import TaskSpec
-from world_model.rssm import RSSM, RSSMConfig
-from world_model.training import TrainConfig
+from world_model.learned.rssm import RSSM, RSSMConfig
+from world_model.learned.training import TrainConfig
 
 FORMAT = "latent-mpc/rssm/1"
 CHECKPOINT_NAME = "latest.pt"

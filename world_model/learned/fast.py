@@ -3,7 +3,7 @@
 ``imagine_rewards(fused, start, actions, noise)`` computes exactly what ``model.reward(model.imagine(start,
 actions))`` computes (same noise, same arithmetic up to float rounding) on one of two paths:
 
-**C** (float32 on the CPU, where ``world_model/kernels.c`` builds; ``ckernels``): the whole population in
+**C** (float32 on the CPU, where ``world_model/learned/kernels.c`` builds; ``ckernels``): the whole population in
 one call. Its weights are packed once (``pack_weights``) into 16-column, K-major blocks; matmul
 micro-kernels (12 rows x 32 columns of accumulators) apply the bias, ELU, GRU gates and the prior's sample
 in their epilogues while the tile is in registers; a block of up to 252 rows (``block_rows``) is carried through
@@ -47,8 +47,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from world_model import ckernels
-from world_model.rssm import RSSM, LatentState
+from world_model.learned import ckernels
+from world_model.learned.rssm import RSSM, LatentState
 
 #: Rows per chunk on the CPU: 128-500 measured alike at N=1000 (1 thread), all clearly better than 1000 or 32-64.
 DEFAULT_CHUNK = 256
@@ -504,7 +504,7 @@ def imagine_rewards(
     Equals ``model.reward(model.imagine(start, actions))`` when ``noise [H, B, S]`` is the draw
     ``imagine`` would make (``draw_noise``), or None for the prior mean. ``chunk`` rows are imagined at a
     time (None: all at once). With ``keep_states`` the imagined states ``[B, H]`` are returned too.
-    ``kernels``: use the C path (``world_model.ckernels``) on the CPU; None: when it loads, False: never
+    ``kernels``: use the C path (``world_model.learned.ckernels``) on the CPU; None: when it loads, False: never
     (eager torch; True raises if it cannot be loaded). ``chunk`` only matters on the eager path.
     """
     D, S, A, _ = fused.sizes

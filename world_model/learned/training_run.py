@@ -17,10 +17,10 @@ import numpy as np
 import torch
 
 from data.spec import TaskSpec
-from world_model.checkpoint import build_model, check_spec, restore_rng, spec_of
 from world_model.cli import seed_globals
-from world_model.rssm import RSSM, RSSMConfig
-from world_model.training import TrainConfig, make_adam, observation_stats, train_config_from_dict
+from world_model.learned.checkpoint import build_model, check_spec, restore_rng, spec_of
+from world_model.learned.rssm import RSSM, RSSMConfig
+from world_model.learned.training import TrainConfig, make_adam, observation_stats, train_config_from_dict
 
 
 @dataclass
