@@ -384,7 +384,7 @@ def test_c_kernels_portable_build_without_avx512(monkeypatch: pytest.MonkeyPatch
 @pytest.mark.skipif(platform.machine() != "x86_64", reason="the profile build reads the x86 time-stamp counter")
 def test_kernel_ab_times_two_builds_and_profiles_the_stages(tmp_path) -> None:
     """The developers' A/B tool (benchmarks/kernel_ab.py): same source twice -> same rewards, a stage profile."""
-    src, tool = ROOT / "world_model" / "kernels.c", str(ROOT / "benchmarks" / "kernel_ab.py")
+    src, tool = ROOT / "world_model" / "learned" / "kernels.c", str(ROOT / "benchmarks" / "kernel_ab.py")
     changed = tmp_path / "changed.c"  # exp's leading coefficient nudged (AVX-512's and the portable one's)
     changed.write_text(src.read_text().replace("1.383683062158525e-3f", "1.6e-3f", 1).replace("1.9875691500e-4f",
                                                                                              "2.5e-4f", 1))
