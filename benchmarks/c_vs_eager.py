@@ -17,6 +17,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from data import atomic
+
 CHILD = """
 import json, sys, time, torch
 torch.set_num_threads(1)
@@ -65,9 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         print(n, result["sizes"][n])
     result["load_average_end"] = os.getloadavg()
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.json.with_name(f".{args.json.name}.tmp")
-    tmp.write_text(json.dumps(result, indent=1) + "\n")
-    os.replace(tmp, args.json)
+    atomic.write_text(args.json, json.dumps(result, indent=1) + "\n")
     return 0
 
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -20,6 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from data import atomic
 from planner.optimizers.cmaes import CMAES
 
 TARGET, BUDGET, SIGMA0, SEEDS = 1e-8, 20_000, 0.3, (1, 2, 3)
@@ -99,9 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         ratios = ({k: sum(r["ours"]) / sum(r[k]) for k in ("cma_plain", "cma_active")} if done else None)  # type: ignore[arg-type]
         result[name] = {**r, "ratio_ours_to": ratios}
         print(name, r, ratios)
-    tmp = args.out.with_name(f".{args.out.name}.tmp")
-    tmp.write_text(json.dumps(result, indent=1) + "\n")
-    os.replace(tmp, args.out)
+    atomic.write_text(args.out, json.dumps(result, indent=1) + "\n")
     return 0
 
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import ctypes
 import json
-import os
 import statistics
 import subprocess
 import sys
@@ -28,6 +27,7 @@ from pathlib import Path
 
 import torch
 
+from data import atomic
 from world_model.bench import planner_bench as pb
 from world_model.learned import ckernels, fast
 
@@ -122,9 +122,7 @@ def main() -> None:
             report["sources"][i]["tsc_cycles_per_transition"] = dict(zip(STAGES[:n_stage], best, strict=True))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.json.with_name(f".{args.json.name}.tmp")
-        tmp.write_text(json.dumps(report, indent=1) + "\n")
-        os.replace(tmp, args.json)
+        atomic.write_text(args.json, json.dumps(report, indent=1) + "\n")
 
 
 if __name__ == "__main__":

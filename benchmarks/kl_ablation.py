@@ -27,6 +27,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
+from data import atomic
+
 ROOT = Path(__file__).resolve().parents[1]
 TASK = "cartpole-swingup"
 # The dataset's online loop: the cpu preset's settings as of this ablation, pinned.
@@ -146,9 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         "updates": args.steps, "episodes_per_model": args.episodes, "planner": "cem --preset cpu", "rows": rows,
     }  # fmt: skip
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_name(f".{args.out.name}.tmp")
-    tmp.write_text(json.dumps(summary, indent=1) + "\n")
-    os.replace(tmp, args.out)
+    atomic.write_text(args.out, json.dumps(summary, indent=1) + "\n")
     for r in rows.values():
         print(f"{r['label']:45s} {r['mean_return']:7.1f} ± {r['stderr_return']:5.1f}")
     return 0

@@ -25,6 +25,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from data import atomic
+
 ROOT = Path(__file__).resolve().parents[1]
 TASK = "cartpole-swingup"
 
@@ -125,9 +127,7 @@ def main(argv: list[str] | None = None) -> int:
                          "openloop_by_step": {r["step"]: r["val_reward_mse_openloop"] for r in records}}  # fmt: skip
     result["load_average_end"] = os.getloadavg()
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_name(f".{args.out.name}.tmp")
-    tmp.write_text(json.dumps(result, indent=1) + "\n")
-    os.replace(tmp, args.out)
+    atomic.write_text(args.out, json.dumps(result, indent=1) + "\n")
     print(json.dumps(result, indent=1))
     return 0
 
