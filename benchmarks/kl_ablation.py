@@ -93,7 +93,8 @@ def read_metrics(path: Path) -> list[dict[str, Any]]:
 def train_and_plan(runs: Path, data: Path, row: str, seed: int, steps: int, episodes: int) -> dict[str, Any]:
     model = runs / f"{row}-s{seed}"
     metrics = model / "metrics.jsonl"
-    if not (metrics.exists() and read_metrics(metrics) and read_metrics(metrics)[-1]["step"] == steps):
+    done = read_metrics(metrics) if metrics.exists() else []
+    if not (done and done[-1]["step"] == steps):
         resume = ["--resume"] if (model / "latest.pt").exists() else []
         run(script("train_model.py") + ["--data", str(data), "--out", str(model), "--steps", str(steps),
              "--seed", str(seed), "--threads", "1", "--rerun", "off", *ROWS[row], *resume],

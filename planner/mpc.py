@@ -33,9 +33,6 @@ from torch import Tensor
 from planner.optimizers.base import Optimizer
 from planner.search import Callback, search_step
 
-__all__ = ["MPC", "Callback", "Plan"]
-
-
 
 @dataclass(frozen=True)
 class Plan:

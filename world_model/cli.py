@@ -167,6 +167,17 @@ def key_value(text: str) -> tuple[str, Any]:
     return key.replace("-", "_"), value
 
 
+def opt_overrides(pairs: list[tuple[str, Any]], own_flags: dict[str, str]) -> dict[str, Any]:
+    """``--opt KEY=VALUE`` pairs as optimizer options; a key that has a flag of its own (``own_flags``:
+    option -> flag) is refused, naming the flag to use."""
+    options = {}
+    for key, value in pairs:
+        if key in own_flags:
+            raise UsageError(f"--opt {key}: use {own_flags[key]} instead")
+        options[key] = value
+    return options
+
+
 # TrainConfig fields a user may set on the command line (one flag per field, same name).
 TRAIN_FLAGS: tuple[tuple[str, Callable[[str], Any], str], ...] = (
     ("batch", positive_int, "sequences per batch (B)"),

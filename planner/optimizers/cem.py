@@ -18,8 +18,6 @@ from torch import Tensor
 
 from planner.optimizers.base import Optimizer, top_finite
 
-__all__ = ["CEM", "DiagonalGaussian", "top_finite"]
-
 
 class DiagonalGaussian(Optimizer):
     """Shared machinery of the Gaussian families: ``mean`` and ``std`` ``[*shape]``, sampling, shift, state.

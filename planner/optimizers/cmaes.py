@@ -47,7 +47,6 @@ from torch import Tensor
 from planner.optimizers.base import SIGMA_MIN, Optimizer
 
 # SIGMA_MIN floors σ in normalized units (float32 resolves ~1e-7), so steps (u − m) / σ stay finite.
-__all__ = ["CMAES", "SIGMA_MIN"]
 
 
 class CMAES(Optimizer):

@@ -15,7 +15,8 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from planner.optimizers.cem import DiagonalGaussian, top_finite
+from planner.optimizers.base import top_finite
+from planner.optimizers.cem import DiagonalGaussian
 
 
 def colored_noise(

@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from planner.mpc import MPC, Callback
+from planner.mpc import MPC
+from planner.search import Callback
 from world_model.learned.evaluators import LatentEvaluator
 from world_model.learned.rssm import RSSM, LatentState
 from world_model.sim.simulator import SimulatorEvaluator

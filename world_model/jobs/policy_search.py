@@ -90,10 +90,8 @@ def optimizer_options(args: argparse.Namespace) -> dict[str, Any]:
     preset = PlannerPreset(horizon=1, population=population, elites=max(2, population // 4),
                            iterations=args.generations, warm_start=False)  # fmt: skip
     given = {k: getattr(args, k) for k in ("population", "elites") if getattr(args, k) is not None}
-    for key, value in args.opt:
-        if key in ("population", "elites", "iterations"):
-            raise UsageError(f"--opt {key}: use --{key if key != 'iterations' else 'generations'} instead")
-        given[key] = value
+    given.update(_cli.opt_overrides(args.opt, {"population": "--population", "elites": "--elites",
+                                               "iterations": "--generations"}))
     try:
         return options_for(args.optimizer, preset, given)
     except ValueError as e:

@@ -91,10 +91,7 @@ def build_planner(args: argparse.Namespace, action_shape: tuple[int, ...], low: 
         raise UsageError(f"--optimizer: unknown {args.optimizer!r}; choose from: {', '.join(OPTIMIZERS)}")
     preset = PRESETS[args.preset].planner
     given = {k: getattr(args, k) for k in ("population", "elites", "iterations") if getattr(args, k) is not None}
-    for key, value in args.opt:
-        if key in ("population", "elites", "iterations", "horizon"):
-            raise UsageError(f"--opt {key}: use --{key} instead")
-        given[key] = value
+    given.update(_cli.opt_overrides(args.opt, {k: f"--{k}" for k in ("population", "elites", "iterations", "horizon")}))
     try:
         options = options_for(args.optimizer, preset, given)
     except ValueError as e:

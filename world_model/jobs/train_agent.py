@@ -216,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise UsageError(f"--preset {args.preset} differs from the run in {out} "
                                  f"({payload['extra'].get('preset')}); resume with the same preset")
             try:
-                run = resume_run(payload, ckpt, spec, device,
+                run = resume_run(payload, ckpt, device,
                                  lambda c: _cli.train_config_from_args(args, c, resumed_from=out))
             except CheckpointError as e:
                 raise RunError(f"cannot resume from {ckpt}: {e}") from None

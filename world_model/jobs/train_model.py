@@ -214,7 +214,7 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
         missing = sorted(set(train_idx + val_idx) - set(store.indices()))
         if missing:
             raise UsageError(f"--data {args.data} lacks episodes {missing[:5]} the run in {out} was trained on")
-        run = resume_run(payload, ckpt, spec, device, lambda c: _cli.train_config_from_args(args, c, resumed_from=out))
+        run = resume_run(payload, ckpt, device, lambda c: _cli.train_config_from_args(args, c, resumed_from=out))
         config = run.config
         start, skipped, block, reward_const = run.step, extra["skipped"], extra["block"], extra["reward_const"]
         val_count = extra["val_batches"]  # the run's own validation set, whatever --val-batches says now

@@ -18,7 +18,7 @@ import torch
 
 from data.spec import TaskSpec
 from world_model.cli import seed_globals
-from world_model.learned.checkpoint import build_model, check_spec, restore_rng, spec_of
+from world_model.learned.checkpoint import build_model, restore_rng
 from world_model.learned.rssm import RSSM, RSSMConfig
 from world_model.learned.training import TrainConfig, make_adam, observation_stats, train_config_from_dict
 
@@ -55,12 +55,11 @@ def new_run(model_config: RSSMConfig, config: TrainConfig, spec: TaskSpec, seed:
     return TrainingRun(model, model_config, config, optimizer, generator, 0, {})
 
 
-def resume_run(payload: dict[str, Any], ckpt: Path, spec: TaskSpec, device: torch.device,
-               overrides: Any = None) -> TrainingRun:  # fmt: skip
-    """The run in checkpoint ``payload`` (read from ``ckpt``), checked to be for ``spec``'s task and
-    observations (``CheckpointError`` otherwise). ``overrides(saved TrainConfig) -> TrainConfig`` checks
-    the flags given on resume against the run's (``cli.train_config_from_args``)."""
-    check_spec(spec_of(payload, ckpt), ckpt, spec.task, spec.obs_shape)
+def resume_run(payload: dict[str, Any], ckpt: Path, device: torch.device, overrides: Any = None) -> TrainingRun:
+    """The run in checkpoint ``payload`` (read from ``ckpt``; the caller has checked its spec against the
+    data with ``checkpoint.check_spec``, mapping a mismatch to its own error). ``overrides(saved
+    TrainConfig) -> TrainConfig`` checks the flags given on resume against the run's
+    (``cli.train_config_from_args``)."""
     model, model_config, _ = build_model(payload, ckpt)
     config = train_config_from_dict(payload["train_config"])
     if overrides is not None:
