@@ -23,8 +23,8 @@ def run(*args: str) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def race_module():  # noqa: ANN201
-    """The race job (scripts/race.py runs it)."""
-    from world_model.jobs import race
+    """The race's library (scripts/race.py runs it)."""
+    from world_model.toy import race
 
     return race
 

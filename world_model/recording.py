@@ -55,12 +55,15 @@ import uuid
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from planner.search import Callback
 from world_model.cli import RunError, UsageError, atomic_write_bytes, positive_float, positive_int
+
+if TYPE_CHECKING:
+    from world_model.toy.race import RaceCallback
 
 MAGIC = b"RRF2"
 FOOTER = b"RRF2FOOT"
@@ -79,10 +82,6 @@ DEFAULT_EVERY = 50
 DEFAULT_TOP = 16
 #: Heavy decisions are skipped while the recorder's own time exceeds this fraction of plan time.
 DEFAULT_BUDGET = 0.04
-
-#: ``callback(terrain, optimizer, seed, iteration, candidates [N, *shape], returns [N], state)`` after every
-#: told batch of every run of scripts/race.py (the hook its recording attaches to).
-RaceCallback = Callable[[str, str, int, int, Any, Any, Mapping[str, Any]], None]
 
 _PALETTE = [
     (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
@@ -140,14 +139,23 @@ def open_recording(
     if every < 1 or top < 1 or (budget is not None and not budget > 0):
         raise ValueError(f"every and top must be >= 1 and budget > 0, got every={every}, top={top}, budget={budget}")
     if mode == "off":
-        return Recorder(every, top)
+        return RaceRecorder(every, top) if layout == "race" else Recorder(every, top)
     path = None
     if mode == "save":
         if out is None:
             raise ValueError("--rerun save needs an output folder")
         Path(out).mkdir(parents=True, exist_ok=True)
         path = free_path(Path(out))
-    return RerunRecorder(app, layout, path, every, top, budget, recording_id or str(uuid.uuid4()))
+    cls = RerunRaceRecorder if layout == "race" else RerunRecorder
+    return cls(app, layout, path, every, top, budget, recording_id or str(uuid.uuid4()))
+
+
+def open_race_recording(mode: str, out: Path | None, app: str, *, every: int = DEFAULT_EVERY,
+                        top: int = DEFAULT_TOP) -> RaceRecorder:
+    """``open_recording`` with the race's layout, typed as the recorder that has the race's methods."""
+    rec = open_recording(mode, out, app, "race", every=every, top=top)
+    assert isinstance(rec, RaceRecorder), f"layout race gives a RaceRecorder, got {type(rec).__name__}"
+    return rec
 
 
 def free_path(out: Path) -> Path:
@@ -216,14 +224,6 @@ class Recorder:
     def log_eval(self, env_step: int, episode_return: float, name: str = "eval_return") -> None:
         """An evaluation (or collected) episode's return against environment steps."""
 
-    def log_terrain(self, name: str, image: Any, low: float, high: float,
-                    optimum: tuple[float, float] | None = None) -> None:
-        """A race terrain: ``image[i, j] = f(x=axis[j], y=axis[i])`` on ``linspace(low, high)`` (row 0 = low)."""
-
-    def race_callback(self, seeds: int = 1) -> RaceCallback | None:
-        """scripts/race.py's callback: populations as points on their terrain (seeds below ``seeds``)."""
-        return None
-
     def log_text(self, text: str) -> None:
         """A line in the recording's log."""
 
@@ -238,6 +238,18 @@ class Recorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class RaceRecorder(Recorder):
+    """A recorder for the policy-search race (``layout="race"``): adds terrains and populations on them."""
+
+    def log_terrain(self, name: str, image: Any, low: float, high: float,
+                    optimum: tuple[float, float] | None = None) -> None:
+        """A race terrain: ``image[i, j] = f(x=axis[j], y=axis[i])`` on ``linspace(low, high)`` (row 0 = low)."""
+
+    def race_callback(self, seeds: int = 1) -> RaceCallback | None:
+        """scripts/race.py's callback: populations as points on their terrain (seeds below ``seeds``)."""
+        return None
 
 
 def _charged(method: Callable[..., None]) -> Callable[..., None]:
@@ -285,8 +297,6 @@ class RerunRecorder(Recorder):
         self._groups: set[str] = set()  # optional views seen so far (the blueprint grows with them)
         self._metrics: list[str] = []
         self._terrains: dict[str, tuple[float, float, int]] = {}
-        self._colors: dict[str, tuple[int, int, int]] = {}
-        self._race: dict[tuple[str, str, int], list[float]] = {}
         self._top: Any = None
         self._closed = False
         self._old_term: Any = None
@@ -509,55 +519,6 @@ class RerunRecorder(Recorder):
             self._relayout()
         self._scalar(f"train/{name}", [float(episode_return)])
 
-    # ------------------------------------------------------------------ race
-    def log_terrain(self, name: str, image: Any, low: float, high: float,
-                    optimum: tuple[float, float] | None = None) -> None:
-        rr, rec = self._rr, self._rec
-        values = _np(image).astype(np.float64)
-        if values.ndim != 2 or values.shape[0] != values.shape[1] or values.shape[0] < 2:
-            raise ValueError(f"terrain image must be [R, R] with R >= 2, got {list(values.shape)}")
-        name = _entity(name)
-        self._terrains[name] = (float(low), float(high), values.shape[0])
-        rec.log(f"race/{name}/map/terrain", rr.Image(_colormap(values[::-1])), static=True)
-        if optimum is not None:
-            rec.log(f"race/{name}/map/optimum", rr.Points2D(self._to_pixels(name, np.asarray([optimum])),
-                    colors=[(255, 255, 255)], radii=-4.0, labels=["optimum"]), static=True)  # fmt: skip
-        self._relayout()
-
-    def race_callback(self, seeds: int = 1) -> RaceCallback | None:
-        def callback(terrain: str, optimizer: str, seed: int, iteration: int, candidates: Any, returns: Any,
-                     state: Mapping[str, Any]) -> None:
-            if seed < seeds:
-                self._on_race(_entity(terrain), _entity(optimizer), seed, iteration, candidates, returns)
-
-        return callback
-
-    def _on_race(self, terrain: str, optimizer: str, seed: int, iteration: int, candidates: Any, returns: Any) -> None:
-        rr = self._rr
-        key = (terrain, optimizer, seed)
-        r = _np(returns).reshape(-1)
-        finite = r[np.isfinite(r)]
-        counts = self._race.setdefault(key, [0.0, -math.inf])
-        counts[0] += r.size
-        counts[1] = max(counts[1], float(finite.max()) if finite.size else -math.inf)
-        self._at(race_iter=iteration, evaluations=int(counts[0]))
-        color = self._colors.setdefault(optimizer, _PALETTE[len(self._colors) % len(_PALETTE)])
-        suffix = "" if seed == 0 else f"/seed{seed}"
-        points = _np(candidates).reshape(r.size, -1)[:, :2]
-        self._log(f"race/{terrain}/map/{optimizer}{suffix}", rr.Points2D(self._to_pixels(terrain, points),
-                                                                      colors=[color], radii=-2.5))
-        if math.isfinite(counts[1]):
-            self._style(f"race/{terrain}/best/{optimizer}{suffix}", [f"{optimizer}{suffix}"], [color])
-            self._scalar(f"race/{terrain}/best/{optimizer}{suffix}", [counts[1]])
-
-    def _to_pixels(self, terrain: str, points: np.ndarray) -> np.ndarray:
-        """Terrain coordinates ``[N, 2]`` to image pixels (y flipped so it points up), as ``log_terrain`` drew it."""
-        if terrain not in self._terrains:
-            return points
-        low, high, res = self._terrains[terrain]
-        scale = (res - 1) / (high - low)
-        return np.stack([(points[:, 0] - low) * scale + 0.5, (high - points[:, 1]) * scale + 0.5], -1)
-
     # ------------------------------------------------------------------ plumbing
     def log_text(self, text: str) -> None:
         self._at()
@@ -651,6 +612,63 @@ class RerunRecorder(Recorder):
                                  rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"))
         return rrb.Blueprint(mpc, _time_panel(rrb, "decision"), rrb.BlueprintPanel(state="collapsed"),
                              rrb.SelectionPanel(state="collapsed"))
+
+
+class RerunRaceRecorder(RerunRecorder, RaceRecorder):
+    """The race's rerun recording: each terrain as an image, each optimizer's populations as points on it."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        self._colors: dict[str, tuple[int, int, int]] = {}
+        self._race: dict[tuple[str, str, int], list[float]] = {}
+        super().__init__(*args, **kwargs)
+
+    def log_terrain(self, name: str, image: Any, low: float, high: float,
+                    optimum: tuple[float, float] | None = None) -> None:
+        rr, rec = self._rr, self._rec
+        values = _np(image).astype(np.float64)
+        if values.ndim != 2 or values.shape[0] != values.shape[1] or values.shape[0] < 2:
+            raise ValueError(f"terrain image must be [R, R] with R >= 2, got {list(values.shape)}")
+        name = _entity(name)
+        self._terrains[name] = (float(low), float(high), values.shape[0])
+        rec.log(f"race/{name}/map/terrain", rr.Image(_colormap(values[::-1])), static=True)
+        if optimum is not None:
+            rec.log(f"race/{name}/map/optimum", rr.Points2D(self._to_pixels(name, np.asarray([optimum])),
+                    colors=[(255, 255, 255)], radii=-4.0, labels=["optimum"]), static=True)  # fmt: skip
+        self._relayout()
+
+    def race_callback(self, seeds: int = 1) -> RaceCallback | None:
+        def callback(terrain: str, optimizer: str, seed: int, iteration: int, candidates: Any, returns: Any,
+                     state: Mapping[str, Any]) -> None:
+            if seed < seeds:
+                self._on_race(_entity(terrain), _entity(optimizer), seed, iteration, candidates, returns)
+
+        return callback
+
+    def _on_race(self, terrain: str, optimizer: str, seed: int, iteration: int, candidates: Any, returns: Any) -> None:
+        rr = self._rr
+        key = (terrain, optimizer, seed)
+        r = _np(returns).reshape(-1)
+        finite = r[np.isfinite(r)]
+        counts = self._race.setdefault(key, [0.0, -math.inf])
+        counts[0] += r.size
+        counts[1] = max(counts[1], float(finite.max()) if finite.size else -math.inf)
+        self._at(race_iter=iteration, evaluations=int(counts[0]))
+        color = self._colors.setdefault(optimizer, _PALETTE[len(self._colors) % len(_PALETTE)])
+        suffix = "" if seed == 0 else f"/seed{seed}"
+        points = _np(candidates).reshape(r.size, -1)[:, :2]
+        self._log(f"race/{terrain}/map/{optimizer}{suffix}", rr.Points2D(self._to_pixels(terrain, points),
+                                                                      colors=[color], radii=-2.5))
+        if math.isfinite(counts[1]):
+            self._style(f"race/{terrain}/best/{optimizer}{suffix}", [f"{optimizer}{suffix}"], [color])
+            self._scalar(f"race/{terrain}/best/{optimizer}{suffix}", [counts[1]])
+
+    def _to_pixels(self, terrain: str, points: np.ndarray) -> np.ndarray:
+        """Terrain coordinates ``[N, 2]`` to image pixels (y flipped so it points up), as ``log_terrain`` drew it."""
+        if terrain not in self._terrains:
+            return points
+        low, high, res = self._terrains[terrain]
+        scale = (res - 1) / (high - low)
+        return np.stack([(points[:, 0] - low) * scale + 0.5, (high - points[:, 1]) * scale + 0.5], -1)
 
 
 def _terminate(signum: int, frame: object) -> None:
