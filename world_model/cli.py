@@ -233,6 +233,21 @@ def prepare_out(out: Path, *, resume: bool = False, markers: tuple[str, ...] = (
     return out
 
 
+#: Written by train-agent, run-mpc and policy-search as their last act: a run folder holding it is a
+#: finished run (the sweep skips it). Its ``return`` is the run's headline figure.
+COMPLETE = "complete.json"
+
+
+def mark_complete(out: Path, job: str, final_return: float | None, **fields: Any) -> None:
+    """Mark the run in ``out`` finished (atomically; the last file a job writes)."""
+    atomic.write_json(Path(out) / COMPLETE, {"job": job, "return": final_return, **fields})
+
+
+def unmark_complete(out: Path) -> None:
+    """A job about to (re)do work in ``out`` first removes a stale mark (say, train-agent resumed to more steps)."""
+    (Path(out) / COMPLETE).unlink(missing_ok=True)
+
+
 def check_out(out: Path | None) -> None:
     """Refuse an ``--out`` that can never be created or written, before any slow setup; creates nothing.
 

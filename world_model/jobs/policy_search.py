@@ -201,6 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         evaluator = LatentPolicyEvaluator(model, policy, beliefs, horizon, discount=args.discount, seed=args.seed)
     try:
         out = _cli.prepare_out(out, markers=(RESULTS,))  # only now: every input above is checked
+        _cli.unmark_complete(out)
     except UsageError:
         if hasattr(evaluator, "close"):
             evaluator.close()
@@ -282,6 +283,7 @@ def main(argv: list[str] | None = None) -> int:
         f"after {results['search']['evaluations']} evaluations ({search_seconds:.0f} s); real return "
         f"{results['mean']:.1f} ± {results['stderr'] or 0:.1f} over {args.episodes} episodes -> {out / RESULTS}"
     )
+    _cli.mark_complete(out, "policy-search", results["mean"], episodes=len(results["returns"]))
     return 0
 
 

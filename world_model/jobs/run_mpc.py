@@ -169,6 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             settings["policy_prior"] = str(args.policy_prior)
     out = _cli.prepare_out(out, markers=(RESULTS,))  # only now: every input above is checked
+    _cli.unmark_complete(out)
     results: dict[str, Any] = {
         "task": env.task, "optimizer": args.optimizer, "settings": settings, "model": args.model, "seed": args.seed,
         "action_repeat": repeat, "episode_steps": args.episode_steps,
@@ -221,5 +222,6 @@ def main(argv: list[str] | None = None) -> int:
         f"{env.task} {args.optimizer} model={args.model}: return {results['mean']:.1f} ± {results['stderr'] or 0:.1f} "
         f"over {args.episodes} episodes, {results['ms_per_decision']:.0f} ms/decision -> {out / RESULTS}"
     )
+    _cli.mark_complete(out, "run-mpc", results["mean"], episodes=len(results["returns"]))
     return 0
 

@@ -148,6 +148,7 @@ def main(argv: list[str] | None = None) -> int:
                          f"preset {args.preset} trains on sequences of {config.length} rows, so give at least "
                          f"{(config.length - 1) * repeat}")
     out = _cli.prepare_out(args.out, resume=args.resume, markers=("latest.pt", CURVE, "data"))
+    _cli.unmark_complete(out)
     try:
         store = EpisodeStore.create_or_open(out / "data", DatasetMeta.from_env(env))
     except MetaMismatchError as e:
@@ -308,5 +309,7 @@ def main(argv: list[str] | None = None) -> int:
     final = f"last eval return {float(evals[-1][1]):.1f} at {evals[-1][0]} env steps" if evals else "no evaluation"
     print(f"{env.task}: {store.num_env_steps} env steps, {store.num_episodes} episodes, {step} updates, "
           f"{final}, {wall():.0f} s -> {out / CURVE}")
+    _cli.mark_complete(out, "train-agent", float(evals[-1][1]) if evals else None, env_steps=store.num_env_steps,
+                       episodes=store.num_episodes, updates=step, wall_s=wall())
     return 0
 
