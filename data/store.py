@@ -355,11 +355,7 @@ class EpisodeStore:
 
         Floating arrays are cast to float32 first; anything else must already match the layout.
         """
-        arrays = {}
-        for k, v in episode.items():
-            a = np.asarray(v)
-            arrays[k] = a.astype(np.float32) if k != "pixels" and np.issubdtype(a.dtype, np.floating) else a
-        check_episode(arrays, self.meta, where=f"episode for {self.root}")
+        arrays = self._arrays(episode)
         steps = len(arrays["reward"]) - 1
         fd, tmp = tempfile.mkstemp(dir=self.root, prefix=".episode-", suffix=".npz.tmp")
         try:
@@ -378,6 +374,43 @@ class EpisodeStore:
             Path(tmp).unlink(missing_ok=True)
             raise
         return path
+
+    def publish(self, episode: Mapping[str, np.ndarray], index: int) -> Path:
+        """Write ``episode`` as episode ``index`` (chosen by the caller, e.g. a collection's driver), atomically.
+
+        The file is written and fsynced under a hidden temp name, then hard-linked to its final name, which
+        fails if that name exists: a retried episode (its worker died after publishing) finds its file there
+        and returns it, and nothing is ever overwritten. Another file holding ``index`` is a DatasetError.
+        """
+        arrays = self._arrays(episode)
+        steps = len(arrays["reward"]) - 1
+        path = self.root / f"episode-{int(index):06d}-{steps}.npz"
+        fd, tmp = tempfile.mkstemp(dir=self.root, prefix=".episode-", suffix=".npz.tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez_compressed(f, **arrays)
+                f.flush()
+                os.fchmod(f.fileno(), atomic.FILE_MODE)
+                os.fsync(f.fileno())
+            with _locked(self.root):
+                other = [e.path for e in self.entries() if e.index == int(index) and e.path != path]
+                if other:
+                    raise _fail(other[0], f"already holds episode index {index}")
+                with contextlib.suppress(FileExistsError):
+                    os.link(tmp, path)
+            atomic.fsync_dir(self.root)
+        finally:
+            Path(tmp).unlink(missing_ok=True)
+        return path
+
+    def _arrays(self, episode: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """``episode``'s arrays, floats cast to float32, checked against the layout."""
+        arrays = {}
+        for k, v in episode.items():
+            a = np.asarray(v)
+            arrays[k] = a.astype(np.float32) if k != "pixels" and np.issubdtype(a.dtype, np.floating) else a
+        check_episode(arrays, self.meta, where=f"episode for {self.root}")
+        return arrays
 
     def __repr__(self) -> str:
         return f"EpisodeStore({str(self.root)!r}, task={self.meta.task!r}, episodes={self.num_episodes})"

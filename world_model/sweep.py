@@ -177,6 +177,9 @@ def execute(run: Run, attempt_label: str = "local") -> Outcome:
     if status == "complete":
         return Outcome(run.key, "skipped", final_return(run), log=str(folder / LOG), host=host)
     argv, resumed, aside = list(run.argv), False, None
+    attempts = 1
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        attempts = int(json.loads((folder / ATTEMPT).read_text()).get("attempt", 0)) + 1
     if status == "partial":
         if run.job in RESUMABLE:
             argv.append("--resume")
@@ -184,9 +187,6 @@ def execute(run: Run, attempt_label: str = "local") -> Outcome:
         else:
             aside = str(set_aside(run))
     folder.mkdir(parents=True, exist_ok=True)
-    attempts = 1
-    with contextlib.suppress(OSError, ValueError, AttributeError):
-        attempts = int(json.loads((folder / ATTEMPT).read_text()).get("attempt", 0)) + 1
     _cli.atomic_write_json(folder / ATTEMPT, {"key": run.key, "host": host, "pid": os.getpid(), "attempt": attempts,
                                               "where": attempt_label, "resumed": resumed, "moved_aside": aside,
                                               "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})  # fmt: skip

@@ -51,7 +51,7 @@ def start(workers: int | None = None, address: str | None = None, timeout: float
     # Ray runs its workers at nice 15 by default, behind any other job on the machine: here the
     # workers do the work, so they run at the driver's priority.
     os.environ.setdefault("RAY_worker_niceness", "0")
-    ray.init(num_cpus=workers, include_dashboard=False, runtime_env=runtime_env, log_to_driver=False,
+    ray.init(address="local", num_cpus=workers, include_dashboard=False, runtime_env=runtime_env, log_to_driver=False,
              logging_level="ERROR")  # fmt: skip
     return ray
 

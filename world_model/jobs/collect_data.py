@@ -5,6 +5,9 @@
 Each episode is written as it finishes, so a killed run keeps every finished episode, and a rerun
 on the same folder appends. Episode k of the dataset (its index) is seeded from (--seed, k), so
 collecting 5 and then 5 more gives the same 10 episodes as collecting 10 at once.
+
+``--workers N`` collects on N Ray actors (``world_model.dist.collection``), each building its environment
+once; the driver hands out the indices, so the files are the same as with one worker, byte for byte.
 """
 
 from __future__ import annotations
@@ -27,6 +30,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--episode-steps", type=positive_int, default=1000, help="env steps per episode, a multiple of the repeat"
     )
     p.add_argument("--pixels", action="store_true", help="record 64x64 RGB frames instead of proprio vectors")
+    p.add_argument("--workers", type=positive_int, default=1,
+                   help="1: collect here (default); N > 1: on N Ray actors of a local instance")
+    p.add_argument("--address", default=None, help="collect on the Ray cluster at HOST:PORT (or auto) instead")
     return p.parse_args(argv)
 
 
@@ -65,24 +71,48 @@ def main(argv: list[str] | None = None) -> int:
         raise UsageError(str(e)) from None
     except DatasetError as e:
         raise _cli.dataset_error(e, args.out, "--out") from None
-    first = entries[-1].index + 1 if entries else 0
+    # The smallest indices not yet taken: after a sequential run these follow the last one; after a killed
+    # parallel run (whose episodes finish out of order) they fill its gaps first.
+    taken, indices, k = {e.index for e in entries}, [], 0
+    while len(indices) < args.episodes:
+        if k not in taken:
+            indices.append(k)
+        k += 1
 
     returns: list[float] = []
     env_steps = 0
     with tqdm(total=args.episodes, unit="ep", desc=env.task, dynamic_ncols=True) as bar:
-        for i in range(args.episodes):
-            init_seed, policy_seed = episode_seeds(args.seed, first + i)
-            try:
-                episode = run_episode(env, random_policy(env, policy_seed), seed=init_seed)
-                store.append(episode)
-            except RenderError as e:
-                raise RunError(str(e)) from None
-            except (DatasetError, OSError) as e:
-                raise RunError(f"cannot write episode to {args.out}: {e}") from None
-            returns.append(float(episode["reward"].sum()))
-            env_steps += (len(episode["reward"]) - 1) * repeat
+
+        def done(index: int, ret: float, decisions: int) -> None:
+            nonlocal env_steps
+            returns.append(ret)
+            env_steps += decisions * repeat
             bar.update(1)
             bar.set_postfix(env_steps=env_steps, mean_return=f"{np.mean(returns):.1f}")
+
+        if args.workers > 1 or args.address:
+            from world_model.dist import cluster
+            from world_model.dist.collection import CollectSpec, collect
+
+            spec = CollectSpec(args.task, args.seed, repeat, args.pixels, args.episode_steps, str(args.out))
+            ray = cluster.start(args.workers if not args.address else None, args.address)
+            try:
+                collect(ray, spec, indices, args.workers, lambda r: done(r["index"], r["return"], r["decisions"]))
+            except Exception as e:  # a worker's error arrives wrapped by Ray: its last line
+                raise RunError(f"collection failed: {_cli.one_line(str(e).strip().splitlines()[-1])}") from None
+            finally:
+                cluster.stop()
+        else:
+            for index in indices:
+                init_seed, policy_seed = episode_seeds(args.seed, index)
+                try:
+                    episode = run_episode(env, random_policy(env, policy_seed), seed=init_seed)
+                    store.publish(episode, index)
+                except RenderError as e:
+                    raise RunError(str(e)) from None
+                except (DatasetError, OSError) as e:
+                    raise RunError(f"cannot write episode to {args.out}: {e}") from None
+                done(index, float(episode["reward"].sum()), len(episode["reward"]) - 1)
 
     print(
         f"collected {len(returns)} episodes ({env_steps} env steps) of {env.task} to {args.out}: "

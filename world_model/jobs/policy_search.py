@@ -18,7 +18,9 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +66,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of starts, search and episodes (default 0)")
     p.add_argument("--threads", type=positive_int, default=1, help="torch and MuJoCo threads (default 1)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/policy-TASK-OPTIMIZER-TIME)")
+    p.add_argument("--workers", type=positive_int, default=1,
+                   help="1: evaluate here (default); N > 1: split each population over N Ray shards")
+    p.add_argument("--address", default=None, help="shard over the Ray cluster at HOST:PORT (or auto) instead")
     _recording.add_rerun_args(p)
     args = p.parse_args(argv)
     if not (0.0 < args.discount <= 1.0):
@@ -125,24 +130,25 @@ def observation_stats(env: Any, seed: int, episodes: int = 2) -> tuple[Any, Any]
     return seen.mean(0), np.maximum(seen.std(0), 1e-2)
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    out = args.out or Path("runs") / f"policy-{args.task or 'model'}-{args.optimizer}-{time.strftime('%Y%m%d-%H%M%S')}"
-    if args.model != "sim" and not Path(args.model).exists():
-        raise UsageError(f"--model {args.model}: no such folder; give 'sim' or a train-model OUT folder")
-    _cli.check_out(out)
-    _cli.check_task(args.task)
 
-    import numpy as np
-    import torch
-    from tqdm import tqdm
+@dataclass
+class Search:
+    """What a policy search runs on, built from its flags alone (so a shard on another node builds the same)."""
 
+    env: Any
+    policy: Any
+    evaluator: Any
+    starts_info: list[Any]
+    data: Path | None
+    repeat: int
+    horizon: int
+    base: int
+
+
+def build_search(args: argparse.Namespace) -> Search:
+    """The environment, the policy and Û(θ)'s evaluator for these flags (the model loaded from its folder)."""
     from planner.policies import make_policy
-    from planner.search import optimize
-    from world_model.policy_files import save_policy
 
-    torch.set_num_threads(args.threads)
-    options = optimizer_options(args)
     model = spec = data = store = None
     if args.model != "sim":
         from world_model.learned.checkpoint import CheckpointError, load_model, read_checkpoint
@@ -180,8 +186,6 @@ def main(argv: list[str] | None = None) -> int:
         mean, std = model.obs_mean.cpu().double(), model.obs_std.cpu().double()
     policy = make_policy(args.policy, env.obs_shape[0], env.action_low, env.action_high, mean, std,
                          hidden=args.hidden or 16)  # fmt: skip
-    opt = build_optimizer(args, policy.dim, options)
-    options = dict(opt.options)
 
     starts_info: list[Any]
     if model is None:
@@ -199,6 +203,40 @@ def main(argv: list[str] | None = None) -> int:
 
         beliefs, starts_info = _latent_starts(model, store, args.rollouts, base + 300_000)
         evaluator = LatentPolicyEvaluator(model, policy, beliefs, horizon, discount=args.discount, seed=args.seed)
+    return Search(env, policy, evaluator, starts_info, Path(data) if data is not None else None, repeat, horizon,
+                  base)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    out = args.out or Path("runs") / f"policy-{args.task or 'model'}-{args.optimizer}-{time.strftime('%Y%m%d-%H%M%S')}"
+    if args.model != "sim" and not Path(args.model).exists():
+        raise UsageError(f"--model {args.model}: no such folder; give 'sim' or a train-model OUT folder")
+    _cli.check_out(out)
+    _cli.check_task(args.task)
+
+    import numpy as np
+    import torch
+    from tqdm import tqdm
+
+    from planner.search import optimize
+    from world_model.policy_files import save_policy
+
+    torch.set_num_threads(args.threads)
+    options = optimizer_options(args)
+    search = build_search(args)
+    env, policy, repeat, horizon, base = search.env, search.policy, search.repeat, search.horizon, search.base
+    opt = build_optimizer(args, policy.dim, options)
+    options = dict(opt.options)
+    evaluator: Any = search.evaluator
+    if args.workers > 1 or args.address:
+        from world_model.dist import cluster
+        from world_model.dist.sharded import ShardedEvaluator
+
+        ray = cluster.start(args.workers if not args.address else None, args.address)
+        # Each shard builds the same evaluator from these flags (paths and seeds, never a pickled model).
+        evaluator = ShardedEvaluator(ray, list(argv if argv is not None else sys.argv[1:]), args.workers,
+                                     local=search.evaluator, on_close=cluster.stop)  # fmt: skip
     try:
         out = _cli.prepare_out(out, markers=(RESULTS,))  # only now: every input above is checked
         _cli.unmark_complete(out)
@@ -209,9 +247,9 @@ def main(argv: list[str] | None = None) -> int:
 
     settings = {"policy": args.policy, "dim": policy.dim, "hidden": getattr(policy, "hidden", None),
                 "generations": args.generations, "rollouts": args.rollouts, "horizon": horizon,
-                "discount": args.discount, "bound": args.bound, "starts": starts_info, **options}  # fmt: skip
-    if data is not None:
-        settings["data"] = str(data)
+                "discount": args.discount, "bound": args.bound, "starts": search.starts_info, **options}  # fmt: skip
+    if search.data is not None:
+        settings["data"] = str(search.data)
     results: dict[str, Any] = {
         "task": env.task, "optimizer": args.optimizer, "settings": settings, "model": args.model, "seed": args.seed,
         "action_repeat": repeat, "episode_steps": args.episode_steps,

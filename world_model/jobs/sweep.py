@@ -53,7 +53,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    from tqdm import tqdm
 
     from world_model import sweep
 
@@ -64,6 +63,23 @@ def main(argv: list[str] | None = None) -> int:
         raise UsageError(f"the grid names a run twice ({next(k for k in keys if keys.count(k) > 1)})")
     sweep.check_grid(runs)  # every run's flags, before anything starts
     budgets = _budgets(args)
+    ray = None
+    if args.address or args.workers > 1:  # before OUT is touched: an unreachable cluster starts nothing
+        from world_model.dist import cluster
+
+        ray = cluster.start(args.workers if not args.address else None, args.address, args.connect_timeout)
+    try:
+        return _run(args, runs, optimizers, budgets, ray)
+    finally:
+        if ray is not None:
+            cluster.stop()
+
+
+def _run(args: argparse.Namespace, runs: list, optimizers: list[str], budgets: list[int] | None, ray: object) -> int:
+    from tqdm import tqdm
+
+    from world_model import sweep
+
     sweep.prepare_sweep(args.out, args.job, args.passthrough)
 
     todo = [r for r in runs if sweep.state(r) != "complete"]
@@ -84,7 +100,8 @@ def main(argv: list[str] | None = None) -> int:
         if outcome.status == "failed":
             counts["failed"] += 1
             failures.append((run, outcome))
-            bar.write(f"FAILED {run.task} seed {run.seed} ({run.optimizer}): {outcome.error} (log: {outcome.log})")
+            bar.write(f"FAILED {run.task} seed {run.seed} ({run.optimizer}): {outcome.error} (log: {outcome.log})",
+                      file=sys.stderr)
         else:
             counts["done"] += 1
             how = " (resumed)" if outcome.resumed else " (restarted)" if outcome.moved_aside else ""
@@ -98,14 +115,10 @@ def main(argv: list[str] | None = None) -> int:
             bar.write(f"{run.key}: finished before, skipped (return {sweep.final_return(run)})")
     show()
     with bar:
-        if args.address or args.workers > 1:
-            from world_model.dist import cluster, sweep_tasks
+        if ray is not None:
+            from world_model.dist import sweep_tasks
 
-            ray = cluster.start(args.workers if not args.address else None, args.address, args.connect_timeout)
-            try:
-                sweep_tasks.run_ray(ray, todo, on_start, on_done)
-            finally:
-                cluster.stop()
+            sweep_tasks.run_ray(ray, todo, on_start, on_done)
         else:
             sweep.run_local(todo, on_start, on_done)
 
