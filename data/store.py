@@ -21,7 +21,9 @@ so ``action[1:]`` are the T decisions and ``reward[1:].sum()`` is the episode's 
 decisions; the episode covered ``T * action_repeat`` env steps.
 
 Writes are atomic: a hidden temp file in the same folder, fsync, then ``os.replace`` to the final
-name under an advisory lock (so concurrent writers never pick the same index); a writer killed
+name under an advisory lock (so concurrent writers never pick the same index), or, for ``publish``
+(an index the caller assigned, as parallel collection does), a hard link that fails if the name
+exists, so nothing is ever overwritten; a writer killed
 mid-write leaves at most a hidden ``.episode-*.tmp`` file, which every reader ignores. Files whose
 names do not start with ``episode-`` (a README, the lock) are ignored; a file named
 ``episode-*.npz`` that is not a valid episode is an error naming it. ``EpisodeStore.open`` checks

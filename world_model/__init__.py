@@ -5,7 +5,8 @@ evaluator with its fused C imagination), ``sim`` (MuJoCo itself as a model, with
 rewards and observations), ``toy`` (analytic worlds with known optima, the race terrains). Beside
 them: ``agents`` (what acts in an environment through a model; policy evaluators), ``bench`` (the
 planner benchmark's pieces), ``jobs`` (every entry point as an importable ``parse_args``/``main``),
-``presets`` (the one preset table), ``policy_files``, ``cli`` (what the jobs share) and ``recording``
-(rerun, imported there only). Imports ``planner`` (the protocol it implements) and ``data`` (the
+``dist`` (sweeps, collection and sharded policy search on Ray, imported there only), ``sweep`` (a
+grid's runs and their resume rules, without Ray), ``presets`` (the one preset table), ``policy_files``,
+``cli`` (what the jobs share) and ``recording`` (rerun, imported there only). Imports ``planner`` (the protocol it implements) and ``data`` (the
 jobs' environments and episode store).
 """
