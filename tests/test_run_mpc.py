@@ -119,3 +119,33 @@ def test_usage_errors(tmp_path: Path, args: list[str], needle: str) -> None:
                    "--episode-steps", 16, "--rerun", "off", "--out", tmp_path / "o", *args, timeout=120)
     assert needle in one_line_error(r, 2, "run_mpc")
     assert not (tmp_path / "o" / "results.json").exists()
+
+
+def test_video_of_the_first_episode(tmp_path: Path) -> None:
+    from PIL import Image
+
+    gif = tmp_path / "videos" / "cartpole.gif"
+    r = run_script("run_mpc", "--task", "cartpole-swingup", "--model", "sim", "--preset", "tiny", "--episodes", 2,
+                   "--episode-steps", 160, "--rerun", "off", "--out", tmp_path / "run", "--video", gif,
+                   "--video-size", 48)
+    assert r.returncode == 0, r.stderr[-2000:]
+    with Image.open(gif) as im:
+        assert im.format == "GIF" and im.size == (48, 48) and im.n_frames == 21, "the reset frame + 20 decisions"
+    video = json.loads((tmp_path / "run" / "results.json").read_text())["video"]
+    assert video["frames"] == 21 and video["bytes"] == gif.stat().st_size and video["fps"] == pytest.approx(12.5)
+    bad = run_script("run_mpc", "--task", "cartpole-swingup", "--model", "sim", "--video", tmp_path / "v.mp4",
+                     "--out", tmp_path / "bad")
+    assert "expected a .gif path" in one_line_error(bad, 2, "run_mpc") and not (tmp_path / "bad").exists()
+
+
+def test_videos_are_thinned_to_fit(tmp_path: Path) -> None:
+    import numpy as np
+
+    from world_model.video import encode_gif, write_gif
+
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 255, (32, 32, 3), dtype=np.uint8) for _ in range(40)]
+    full = len(encode_gif(frames, 10.0))
+    info = write_gif(tmp_path / "v.gif", frames, 10.0, max_bytes=full // 3)
+    assert info["stride"] >= 4 and info["bytes"] <= full // 3 and info["fps"] == 10.0 / info["stride"]
+    assert info["frames"] == len(frames[:: info["stride"]])

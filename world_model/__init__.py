@@ -7,6 +7,6 @@ them: ``agents`` (what acts in an environment through a model; policy evaluators
 planner benchmark's pieces), ``jobs`` (every entry point as an importable ``parse_args``/``main``),
 ``dist`` (sweeps, collection and sharded policy search on Ray, imported there only), ``sweep`` (a
 grid's runs and their resume rules, without Ray), ``presets`` (the one preset table), ``policy_files``,
-``cli`` (what the jobs share) and ``recording`` (rerun, imported there only). Imports ``planner`` (the protocol it implements) and ``data`` (the
-jobs' environments and episode store).
+``cli`` (what the jobs share) and ``recording`` (rerun, imported there only). Imports ``planner`` (the
+protocol it implements) and ``data`` (the jobs' environments and episode store).
 """

@@ -56,6 +56,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="torch CPU threads (default torch's; 1 is robust on a busy machine)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where the model plans (default cpu)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/mpc-TASK-OPTIMIZER-TIME)")
+    p.add_argument("--video", type=Path, default=None, help="write the first episode as an animated GIF here "
+                   "(at most 2 MB: frames are thinned to fit)")
+    p.add_argument("--video-size", type=positive_int, default=128, help="the video's frame size in pixels (128)")
     _recording.add_rerun_args(p)
     args = p.parse_args(argv)
     if args.policy is not None:  # a fixed policy acts: nothing of the planner is used, so nothing of it is taken
@@ -117,6 +120,10 @@ def main(argv: list[str] | None = None) -> int:
         raise UsageError(f"--model {args.model}: no such folder; give 'sim' or a train-model OUT folder")
     _cli.check_out(out)
     _cli.check_task(args.task)
+    if args.video is not None:
+        if args.video.suffix.lower() != ".gif":
+            raise UsageError(f"--video {args.video}: expected a .gif path (animated GIF is the format written)")
+        _cli.check_out(args.video.parent)
 
     import numpy as np
     import torch
@@ -188,6 +195,7 @@ def main(argv: list[str] | None = None) -> int:
                 agent.reset()
                 obs = env.reset(seed=args.seed * 10_007 + episode)
                 ret, done, fallbacks = 0.0, False, 0
+                frames = [env.render(args.video_size)] if args.video is not None and episode == 0 else None
                 while not done:
                     decision, env_step = results["decisions"], results["env_steps"]
                     action = agent(obs, callback=rec.plan_callback(decision, env_step, elites=elites))
@@ -204,6 +212,8 @@ def main(argv: list[str] | None = None) -> int:
                         rec.log_fallback(decision, env_step)
                     obs, reward, done = env.step(action)
                     ret += reward
+                    if frames is not None:
+                        frames.append(env.render(args.video_size))
                     rec.log_env(decision, env_step, action=action, reward=reward, episode_return=ret,
                                 frame=lambda: env.render(64))
                     results["decisions"] += 1
@@ -211,6 +221,13 @@ def main(argv: list[str] | None = None) -> int:
                     bar.update(1)
                     bar.set_postfix(ep=episode, env_step=results["env_steps"], ret=f"{ret:.1f}",
                                     plan_ms=f"{plan_ms[-1]:.0f}", fallbacks=sum(results["fallbacks"]) + fallbacks)
+                if frames is not None:
+                    from world_model.video import write_gif
+
+                    fps = 1.0 / (env.dm_env.control_timestep() * repeat)  # real time: one frame per decision
+                    args.video.parent.mkdir(parents=True, exist_ok=True)
+                    results["video"] = {"path": str(args.video), **write_gif(args.video, frames, fps)}
+                    frames = None
                 rec.log_eval(results["env_steps"], ret, name="episode_return")
                 results["returns"].append(ret)
                 results["fallbacks"].append(fallbacks)
