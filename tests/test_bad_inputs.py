@@ -193,6 +193,18 @@ CASES: list[Case] = [
     case("race", "--lqr --horizon 0 --out {new}", 2, "argument --horizon: expected a positive integer, got 0"),
     case("race", "--terrain traps --seeds 1 --budget 10 --optimizers cem --rerun off --out {file}/out", 2,
          "--out {file}/out is not writable"),
+    # ------------------------------------------------------------------ sweep
+    case("sweep", "--job run-mpc --task cartpole-swingdown --out {new} -- --model sim", 2, "cartpole-swingdown"),
+    case("sweep", "--job run-mpc --task cartpole-swingup --optimizer cme --out {new} -- --model sim", 2,
+         "--optimizer 'cme' is not one of: random, cem"),
+    case("sweep", "--job policy-search --task cartpole-swingup --out {new} -- --model sim --env-steps 3", 2,
+         "policy-search cartpole-swingup/cmaes/s0: unrecognized arguments: --env-steps 3"),
+    case("sweep", "--job run-mpc --task cartpole-swingup --workers 0 --out {new} -- --model sim", 2,
+         "argument --workers: expected a positive integer, got 0"),
+    case("sweep", "--job run-mpc --task cartpole-swingup --address nowhere --out {new} -- --model sim", 2,
+         "--address 'nowhere': expected HOST:PORT"),
+    case("sweep", "--job run-mpc --task cartpole-swingup --out {file}/out -- --model sim", 2,
+         "--out {file}/out is not writable"),
     # ------------------------------------------------------------------ summarize, view_run
     case("summarize", "{missing}", 2, "{missing}: not a run folder"),
     case("summarize", "{empty}", 2, "{empty}: holds neither results.json nor curve.csv"),
