@@ -96,7 +96,7 @@ def main() -> int:
     result: dict[str, object] = {"command": "python benchmarks/dist_bench.py " + " ".join(sys.argv[1:]),
                                  "cpu": cpu(), "load_before": load_before}  # fmt: skip
 
-    episode_steps = 200 if args.quick else 500
+    episode_steps = 200 if args.quick else 504
     grid = ["--job", "run-mpc", "--task", "cartpole-swingup", "--seed", *range(6)]
     flags = ["--", "--model", "sim", "--preset", "cpu", "--episodes", 1, "--episode-steps", episode_steps,
              "--rerun", "off"]  # fmt: skip
