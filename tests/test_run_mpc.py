@@ -149,3 +149,21 @@ def test_videos_are_thinned_to_fit(tmp_path: Path) -> None:
     info = write_gif(tmp_path / "v.gif", frames, 10.0, max_bytes=full // 3)
     assert info["stride"] >= 4 and info["bytes"] <= full // 3 and info["fps"] == 10.0 / info["stride"]
     assert info["frames"] == len(frames[:: info["stride"]])
+
+
+def test_weights_only_copy_plans_like_the_full_checkpoint(tiny_model: Path, tmp_path: Path) -> None:
+    import torch
+
+    from world_model.learned.checkpoint import export_weights
+
+    slim = export_weights(tiny_model, tmp_path / "slim")
+    payload = torch.load(slim, weights_only=True)
+    assert payload["optimizer"] is None and payload["rng"] is None and set(payload["extra"]) <= {
+        "preset", "seed", "exported_from_step"}
+    assert slim.stat().st_size < (tiny_model / "latest.pt").stat().st_size
+    args = ["--preset", "tiny", "--episodes", 1, "--episode-steps", 80, "--rerun", "off"]
+    full = run_script("run_mpc", "--model", tiny_model, *args, "--out", tmp_path / "full")
+    copy = run_script("run_mpc", "--model", tmp_path / "slim", *args, "--out", tmp_path / "copy")
+    assert full.returncode == 0 and copy.returncode == 0, (full.stderr[-1500:], copy.stderr[-1500:])
+    returns = [json.loads((tmp_path / d / "results.json").read_text())["returns"] for d in ("full", "copy")]
+    assert returns[0] == returns[1]

@@ -131,6 +131,25 @@ def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     return payload
 
 
+#: What a weights-only copy keeps from ``extra`` (the run's identity, not its resume state).
+_EXTRA_KEPT = ("preset", "seed")
+
+
+def export_weights(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> Path:
+    """Copy the checkpoint in ``src`` to ``dst/latest.pt`` without what only training needs (Adam's state,
+    RNG states, resume counters): a model to plan with, loadable by every ``--model DIR``, a third the size."""
+    payload = read_checkpoint(src)
+    build_model(payload, checkpoint_path(src))  # refuse to copy what would not load
+    slim = {**payload, "optimizer": None, "rng": None,
+            "extra": {**{k: v for k, v in payload.get("extra", {}).items() if k in _EXTRA_KEPT},
+                      "exported_from_step": int(payload.get("step", 0))}}  # fmt: skip
+    dst = Path(dst)
+    dst.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    torch.save(slim, buf)
+    return atomic.write_bytes(dst / CHECKPOINT_NAME, buf.getvalue())
+
+
 def spec_of(payload: dict[str, Any], file: Path | str = "checkpoint") -> TaskSpec:
     """The checkpoint's TaskSpec; CheckpointError if it has none or a malformed one."""
     try:
