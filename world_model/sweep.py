@@ -3,7 +3,7 @@
     OUT/sweep.json                     the grid (job, its flags) a later call must match to continue it
     OUT/TASK/OPTIMIZER/sSEED/          one run: the job's own files, plus
         log.txt                        everything the run printed (appended over attempts)
-        attempt.json                   where and when the latest attempt started (host, pid, attempt)
+        attempt.json                   the latest attempt: host, pid, number, start and end, seconds, load average
         complete.json                  the job's mark that the run finished (world_model.cli.COMPLETE)
     OUT/_partial/TASK/OPTIMIZER/sSEED-N/  a run-mpc or policy-search attempt that did not finish, set aside
     OUT/summary/                       summarize's tables and plot over the finished runs
@@ -187,9 +187,10 @@ def execute(run: Run, attempt_label: str = "local") -> Outcome:
         else:
             aside = str(set_aside(run))
     folder.mkdir(parents=True, exist_ok=True)
-    _cli.atomic_write_json(folder / ATTEMPT, {"key": run.key, "host": host, "pid": os.getpid(), "attempt": attempts,
-                                              "where": attempt_label, "resumed": resumed, "moved_aside": aside,
-                                              "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})  # fmt: skip
+    record = {"key": run.key, "host": host, "pid": os.getpid(), "attempt": attempts, "where": attempt_label,
+              "resumed": resumed, "moved_aside": aside, "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+              "load_at_start": os.getloadavg()}  # fmt: skip
+    _cli.atomic_write_json(folder / ATTEMPT, record)
     module = importlib.import_module(JOBS[run.job])
     error = None
     with open(folder / LOG, "a", buffering=1) as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
@@ -205,6 +206,10 @@ def execute(run: Run, attempt_label: str = "local") -> Outcome:
             traceback.print_exc()
             error = _cli.one_line(f"{type(e).__name__}: {e}")
     seconds = time.perf_counter() - start
+    with contextlib.suppress(OSError):  # the machine's load beside the run's time (BENCHMARKS.md asks for both)
+        record.update(seconds=round(seconds, 1), load_at_end=os.getloadavg(),
+                      ended=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+        _cli.atomic_write_json(folder / ATTEMPT, record)
     if error is None and state(run) != "complete":
         error = f"{run.job} returned without marking the run complete ({COMPLETE})"
     if error is not None:

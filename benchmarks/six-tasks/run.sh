@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# Issue 18: the learned model on the six PlaNet tasks. The online loop (cpu preset, PlaNet's action repeats,
+# 1000-step episodes) to 100k env steps for each seed, two runs at a time on Ray; then each final model's
+# 10 fresh episodes with run-mpc (same preset) and a video of the first; then the summary into
+# benchmarks/six-tasks/ (curves, results, table, figure, the shipped weights of seed 0).
+#
+#   bash benchmarks/six-tasks/run.sh RUNS [WORKERS]        (TASKS="..." SEEDS="..." to run a part)
+#
+# Every step is idempotent: run it again after a kill and the grid continues (finished runs skipped,
+# unfinished train-agent runs resumed bit for bit).
+set -euo pipefail
+RUNS=${1:?usage: run.sh RUNS [WORKERS]}
+WORKERS=${2:-2}
+TASKS=${TASKS:-"cartpole-swingup reacher-easy cheetah-run finger-spin ball_in_cup-catch walker-walk"}
+SEEDS=${SEEDS:-"0 1 2"}
+HERE=$(cd "$(dirname "$0")" && pwd)
+# shellcheck disable=SC2086
+python scripts/sweep.py --job train-agent --task $TASKS --seed $SEEDS --workers "$WORKERS" --out "$RUNS/train" \
+    -- --env-steps 100000 --preset cpu --rerun off || true   # a failed run is reported; the rest goes on
+# Evaluate only finished models (a run in progress has a latest.pt too).
+for task in $TASKS; do
+  finished=""
+  for seed in $SEEDS; do
+    [ -f "$RUNS/train/$task/cem/s$seed/complete.json" ] && finished="$finished $seed"
+  done
+  [ -n "$finished" ] || continue
+  # shellcheck disable=SC2086
+  python scripts/sweep.py --job run-mpc --task "$task" --seed $finished --workers "$WORKERS" --out "$RUNS/eval" \
+      -- --model "$RUNS/train/{task}/cem/s{seed}" --preset cpu --episodes 10 --rerun off \
+      --video "$RUNS/eval/{task}/cem/s{seed}/video.gif" || true
+done
+python "$HERE/summarize_six.py" --runs "$RUNS" --out "$HERE"

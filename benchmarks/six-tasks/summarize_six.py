@@ -1,0 +1,167 @@
+"""Collect issue 18's grid into benchmarks/six-tasks/: curves, results, videos, shipped weights, table, figure.
+
+    python benchmarks/six-tasks/summarize_six.py --runs RUNS --out benchmarks/six-tasks
+
+RUNS is the folder ``run.sh`` filled: ``RUNS/train/TASK/cem/sSEED`` (the online loop, sweep layout) and
+``RUNS/eval/TASK/cem/sSEED`` (run-mpc on the final model, 10 episodes, with ``video.gif``). Writes, under OUT:
+
+    runs/TASK/sSEED/curve.csv, results.json, attempt.json   each finished run's small outputs
+    videos/TASK.gif                                         seed 0's evaluation video
+    models/TASK/latest.pt                                   seed 0's final model, weights only
+    summary.json, summary.md, curves.png                    the table and the six-panel figure
+    README.md                                               which runs are done and which remain
+
+Runs that have not finished are listed as remaining and left out of every mean.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import shutil
+from pathlib import Path
+
+TASKS = ("cartpole-swingup", "reacher-easy", "cheetah-run", "finger-spin", "ball_in_cup-catch", "walker-walk")
+SEEDS = (0, 1, 2)
+#: DreamerV3 with proprio inputs at 100k env steps (REFERENCE.md): the targets.
+DREAMERV3 = {"cartpole-swingup": 528, "reacher-easy": 693, "cheetah-run": 283, "finger-spin": 766,
+             "ball_in_cup-catch": 730, "walker-walk": 475}  # fmt: skip
+MEAN_TARGET = 650.0
+
+
+def mean_se(values: list[float]) -> tuple[float | None, float | None]:
+    if not values:
+        return None, None
+    m = sum(values) / len(values)
+    if len(values) < 2:
+        return m, None
+    return m, math.sqrt(sum((v - m) ** 2 for v in values) / (len(values) - 1) / len(values))
+
+
+def fmt(m: float | None, se: float | None) -> str:
+    if m is None:
+        return "—"
+    return f"{m:.1f} ± {se:.1f}" if se is not None else f"{m:.1f}"
+
+
+def read_curve(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--runs", type=Path, required=True, help="the folder run.sh filled")
+    p.add_argument("--out", type=Path, required=True, help="where the summary goes (benchmarks/six-tasks)")
+    args = p.parse_args()
+    from world_model.learned.checkpoint import export_weights
+
+    rows, status = [], []
+    curves: dict[str, list[list[tuple[int, float]]]] = {}
+    for task in TASKS:
+        evals_100k, finals, points = [], [], []
+        for seed in SEEDS:
+            train = args.runs / "train" / task / "cem" / f"s{seed}"
+            ev = args.runs / "eval" / task / "cem" / f"s{seed}"
+            done_train, done_eval = (train / "complete.json").exists(), (ev / "complete.json").exists()
+            attempt = json.loads((train / "attempt.json").read_text()) if (train / "attempt.json").exists() else {}
+            entry = {"task": task, "seed": seed, "trained": done_train, "evaluated": done_eval}
+            if (train / "curve.csv").exists():
+                curve = read_curve(train / "curve.csv")
+                entry["env_steps"] = int(curve[-1]["env_steps"]) if curve else 0
+                entry["wall_s"] = float(curve[-1]["wall_s"]) if curve else None
+            entry["load"] = [attempt.get("load_at_start"), attempt.get("load_at_end")]
+            status.append(entry)
+            if not done_train:
+                continue
+            target = args.out / "runs" / task / f"s{seed}"
+            target.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(train / "curve.csv", target / "curve.csv")
+            shutil.copy2(train / "attempt.json", target / "attempt.json")
+            pts = [(int(r["env_steps"]), float(r["eval_return"])) for r in curve if r.get("eval_return")]
+            points.append(pts)
+            evals_100k.append(pts[-1][1])
+            if seed == 0:
+                export_weights(train, args.out / "models" / task)
+            if done_eval:
+                shutil.copy2(ev / "results.json", target / "results.json")
+                finals.append(float(json.loads((ev / "results.json").read_text())["mean"]))
+                if seed == 0 and (ev / "video.gif").exists():
+                    (args.out / "videos").mkdir(parents=True, exist_ok=True)
+                    shutil.copy2(ev / "video.gif", args.out / "videos" / f"{task}.gif")
+        curves[task] = points
+        e_m, e_se = mean_se(evals_100k)
+        f_m, f_se = mean_se(finals)
+        rows.append({"task": task, "dreamerv3": DREAMERV3[task], "seeds_trained": len(evals_100k),
+                     "seeds_evaluated": len(finals), "eval_100k": e_m, "eval_100k_se": e_se, "final": f_m,
+                     "final_se": f_se,
+                     "meets": None if e_m is None or f_m is None or len(finals) < len(SEEDS) else
+                     bool(e_m >= DREAMERV3[task] and f_m >= DREAMERV3[task])})  # fmt: skip
+    complete = [r for r in rows if r["seeds_evaluated"] == len(SEEDS)]
+    six_mean = sum(r["final"] for r in complete) / len(complete) if len(complete) == len(TASKS) else None
+    summary = {"rows": rows, "six_task_mean_final": six_mean, "mean_target": MEAN_TARGET, "runs": status}
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+
+    lines = ["| task | DreamerV3 (100k) | loop's eval at 100k | final model, 10 episodes | seeds | meets |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        meets = "—" if r["meets"] is None else ("yes" if r["meets"] else "no")
+        lines.append(f"| {r['task']} | {r['dreamerv3']} | {fmt(r['eval_100k'], r['eval_100k_se'])} | "
+                     f"{fmt(r['final'], r['final_se'])} | {r['seeds_evaluated']}/{len(SEEDS)} | {meets} |")
+    mean_text = "—" if six_mean is None else f"{six_mean:.1f}"
+    lines.append(f"| six-task mean | 579 | | {mean_text} | | target {MEAN_TARGET:.0f} |")
+    (args.out / "summary.md").write_text("\n".join(lines) + "\n")
+
+    state = ["| task | seed | trained (env steps) | evaluated | wall (s) | load avg at start / end |",
+             "|---|---|---|---|---|---|"]
+    for e in status:
+        load = " / ".join("—" if x is None else f"{x[0]:.1f}" for x in e["load"])
+        state.append(f"| {e['task']} | {e['seed']} | {'done' if e['trained'] else 'remaining'} "
+                     f"({e.get('env_steps', 0)}) | {'done' if e['evaluated'] else 'remaining'} | "
+                     f"{e.get('wall_s') or '—'} | {load} |")
+    readme = ["# Issue 18: the six PlaNet tasks with the learned model", "",
+              "Made by `bash benchmarks/six-tasks/run.sh RUNS` (its last step, `summarize_six.py`, writes this "
+              "folder). Targets: DreamerV3-proprio's 100k-step scores.", "", *lines, "", "## Runs", "", *state, ""]
+    (args.out / "README.md").write_text("\n".join(readme))
+    plot(args.out / "curves.png", curves)
+    print("\n".join(lines))
+    return 0
+
+
+def plot(path: Path, curves: dict[str, list[list[tuple[int, float]]]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 3, figsize=(12, 6.5), dpi=100, sharex=True)
+    for ax, task in zip(axes.flat, TASKS, strict=True):
+        runs = curves.get(task, [])
+        if runs:
+            steps = sorted(set.intersection(*(set(s for s, _ in pts) for pts in runs)))
+            values = [[dict(pts)[s] for pts in runs] for s in steps]
+            m = [sum(v) / len(v) for v in values]
+            se = [mean_se(v)[1] or 0.0 for v in values]
+            ax.plot(steps, m, "o-", ms=3, label=f"latent-mpc ({len(runs)} seeds)")
+            ax.fill_between(steps, [a - b for a, b in zip(m, se, strict=True)],
+                            [a + b for a, b in zip(m, se, strict=True)], alpha=0.25)  # fmt: skip
+        ax.axhline(DREAMERV3[task], color="tab:red", ls="--", lw=1, label="DreamerV3 at 100k")
+        ax.set_title(task, fontsize=10)
+        ax.set_ylim(0, 1000)
+        ax.set_xlim(0, 100_000)
+        ax.grid(alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("env steps")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("eval return (mean ± s.e.)")
+    axes.flat[0].legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
