@@ -381,6 +381,32 @@ def test_c_kernels_portable_build_without_avx512(monkeypatch: pytest.MonkeyPatch
 
 
 @needs_kernels
+def test_the_loaded_build_follows_this_cpus_flags() -> None:
+    """-march=native: AVX-512 where the CPU has it, else AVX2's path, with the tiles each path was tuned for."""
+    info = ckernels.build_info()
+    simd = set(info["cpu_simd"])
+    expect = "avx512" if "avx512f" in simd else "avx2" if "avx2" in simd else info["path"]
+    if any(f.startswith("-mno-avx512") for f in info["flags"]):
+        assert info["path"] != "avx512"
+    else:
+        assert info["path"] == expect, info
+    assert (info["mr"], info["mr_gru"]) == ((12, 6) if info["path"] == "avx512" else (2, 2)), info
+
+
+@pytest.mark.skipif(platform.machine() != "x86_64" or ckernels.compiler() is None, reason="x86 -march targets")
+@pytest.mark.parametrize("march, path", [("sapphirerapids", "avx512 MR=12 MR_GRU=6"), ("icelake-server",
+                         "avx512 MR=12 MR_GRU=6"), ("znver3", "avx2 MR=2 MR_GRU=2"), ("x86-64", "portable-16-byte MR=2 MR_GRU=2")])
+def test_the_build_for_each_cpu_kind_picks_its_path(march: str, path: str, tmp_path) -> None:  # noqa: ANN001
+    """Compiled (not run) for other CPUs: the path follows the target's flags, so no CPU gets a path it lacks."""
+    flags = [f for f in ckernels.FLAGS if f != "-march=native"]
+    so = tmp_path / f"{march}.so"
+    done = subprocess.run([ckernels.compiler(), *flags, f"-march={march}", "-o", str(so), str(ckernels.SOURCE)],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-1000:]
+    assert path.encode() + b"\0" in so.read_bytes(), f"{march}: the build does not name {path!r}"
+
+
+@needs_kernels
 @pytest.mark.skipif(platform.machine() != "x86_64", reason="the profile build reads the x86 time-stamp counter")
 def test_kernel_ab_times_two_builds_and_profiles_the_stages(tmp_path) -> None:
     """The developers' A/B tool (benchmarks/kernel_ab.py): same source twice -> same rewards, a stage profile."""

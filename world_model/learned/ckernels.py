@@ -55,6 +55,7 @@ _W = ctypes.POINTER(RSSMWeights)
 SIGNATURES = {
     "rssm_workspace": ((_W, _I, _I), _I),
     "rssm_imagine": ((_W, _I, _I, _I, _P, _I, _P, _I, _P, _P, _I, _I, _P, _I, _P, _I, _I, _P), None),
+    "rssm_build": ((), ctypes.c_char_p),
 }
 
 
@@ -158,6 +159,17 @@ def load() -> ctypes.CDLL | None:
                   f"runs in eager torch, {EAGER_SLOWDOWN} slower (LATENT_MPC_KERNELS=0 silences this)",
                   file=sys.stderr)  # fmt: skip
         return lib
+
+
+def build_info() -> dict[str, object] | None:
+    """What the loaded build is: its vector path (``avx512``, ``avx2``, ...), tile rows, compiler flags, and
+    the CPU it runs on (model and SIMD flags); None when the kernels are not loaded."""
+    lib = load()
+    if lib is None:
+        return None
+    path, *tiles = lib.rssm_build().decode().split()
+    return {"path": path, **{k.lower(): int(v) for k, v in (t.split("=") for t in tiles)}, "flags": list(flags()),
+            "cpu": cpu_model(), "cpu_simd": simd_flags()}  # fmt: skip
 
 
 def why_not() -> str | None:

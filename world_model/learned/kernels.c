@@ -560,6 +560,21 @@ static int64_t head_pad(const rssm_weights *w) {
 }
 
 /* Floats of scratch rssm_imagine needs for row blocks of R rows and horizon H. */
+/* Which vector path and tiles this build compiled (ckernels.build_info): the build follows the CPU it was
+ * compiled for (-march=native), so a CPU without AVX-512 gets the portable path by itself. */
+#define LM_STR2(x) #x
+#define LM_STR(x) LM_STR2(x)
+#if defined(__AVX512F__)
+#define LM_PATH "avx512"
+#elif defined(__AVX2__)
+#define LM_PATH "avx2"
+#elif defined(__AVX__)
+#define LM_PATH "avx"
+#else
+#define LM_PATH "portable-16-byte"
+#endif
+const char *rssm_build(void) { return LM_PATH " MR=" LM_STR(MR) " MR_GRU=" LM_STR(MR_GRU); }
+
 int64_t rssm_workspace(const rssm_weights *w, int64_t R, int64_t H) {
     return R * (2 * pad16(w->D) + 2 * pad16(w->U) + pad16(w->S) + 3 * VL + H * w->A + 2 * head_pad(w));
 }
