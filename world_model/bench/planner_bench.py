@@ -147,6 +147,56 @@ def matmul_peak(repeats: int = 5, sizes: tuple[int, ...] = (1024, 2048), device:
     return {"wall_gflops": best["wall"], "cpu_gflops": best["cpu"], "cpu_gflops_by_size": by_size}
 
 
+def peak_slice(seconds: float = 0.3, n: int = 1024, device: str = "cpu") -> Callable[[], Timing]:
+    """A matmul slice of about ``seconds`` (n × n, the size that peaks on these CPUs), for pairing with planner
+    timings: call it, and ``2 n^3 reps / t`` is the peak over just that slice."""
+    a, b = (torch.randn(n, n, device=device) for _ in range(2))
+    out = torch.empty(n, n, device=device)
+    t = timed(lambda: (torch.mm(a, b, out=out), _sync(device)))
+    reps = max(1, round(seconds / max(t.wall, 1e-6)))
+
+    def run() -> Timing:
+        def body() -> None:
+            for _ in range(reps):
+                torch.mm(a, b, out=out)
+            _sync(device)
+
+        return timed(body)
+
+    run.flops = 2 * n**3 * reps  # type: ignore[attr-defined]
+    return run
+
+
+def paired(first: Callable[[], object], second: Callable[[], object], pairs: int,
+           device: str = "cpu") -> list[tuple[Timing, Timing]]:  # fmt: skip
+    """``pairs`` adjacent timings of ``first`` and ``second`` (ABBA order, so neither always runs first):
+    the two of a pair run a few hundred ms apart, so the machine's drift, minutes long, cancels in their
+    ratio. ``first`` or ``second`` may return a ``Timing`` itself (a peak slice); otherwise it is timed here."""
+
+    def one(fn: Callable[[], object]) -> Timing:
+        got: list[object] = []
+        t = timed(lambda: (got.append(fn()), _sync(device)))
+        return got[0] if isinstance(got[0], Timing) else t
+
+    out = []
+    for k in range(pairs):
+        if k % 2 == 0:
+            a = one(first)
+            b = one(second)
+        else:
+            b = one(second)
+            a = one(first)
+        out.append((a, b))
+    return out
+
+
+def spread(values: list[float]) -> dict[str, float | int]:
+    """Median, quartiles and range of paired ratios."""
+    v = sorted(values)
+    q = statistics.quantiles(v, n=4, method="inclusive") if len(v) > 1 else [v[0]] * 3
+    return {"median": statistics.median(v), "min": v[0], "q1": q[0], "q3": q[2], "max": v[-1], "pairs": len(v)}
+
+
 def _sync(device: str | torch.device) -> None:
     if torch.device(device).type == "cuda":
         torch.cuda.synchronize()

@@ -39,6 +39,8 @@ def parse(argv: list[str] | None):  # noqa: ANN201 - argparse.Namespace
                    help="which clock the headline numbers use; auto: process CPU time with 1 thread on the "
                         "CPU (robust on a shared machine), else wall time")  # fmt: skip
     p.add_argument("--no-torchrl", action="store_true", help="skip the TorchRL contender (ratios null)")
+    p.add_argument("--pairs", type=_cli.positive_int, default=None,
+                   help="adjacent pairs behind each paired ratio (default 15, quick 5)")
     args = p.parse_args(argv)
     for name in ("json", "plot"):
         path = getattr(args, name)
@@ -85,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     small_repeats = repeats + 2
     sweep_repeats = 1 if args.quick else repeats
     steps = (len(main_set) * (repeats + 1) + len(small_set) * (small_repeats + 1)
-             + sum(len(v) * sweep_repeats for v in sweeps.values()) + 2)  # fmt: skip
+             + sum(len(v) * sweep_repeats for v in sweeps.values()) + 4)  # fmt: skip
     bar = tqdm(total=steps, desc="bench", unit="run", file=sys.stderr, disable=None)
 
     peak = pb.matmul_peak(repeats=3 if args.quick else 5, device=args.device)
@@ -98,6 +100,22 @@ def main(argv: list[str] | None = None) -> int:
     peak_again = pb.matmul_peak(repeats=3 if args.quick else 5, device=args.device)  # the peak, after the drift too
     bar.update()
     peak_gflops = max(peak[f"{clock}_gflops"], peak_again[f"{clock}_gflops"])
+
+    # Paired ratios (issue 19): each planner timing next to a peak slice or a rival's timing, a few hundred
+    # ms apart; the median of the per-pair ratios survives the machine's drift, which the best-of figures
+    # above (a peak taken at the start and the end, minutes from the planner's timings) do not.
+    pairs = args.pairs or (5 if args.quick else 15)
+    slice_ = pb.peak_slice(device=args.device)
+    decision_flops = flops * base.transitions
+    peak_pairs = pb.paired(main_set["ours"], slice_, pairs, args.device)
+    paired_peak = [decision_flops / a.get(clock) / (slice_.flops / b.get(clock)) for a, b in peak_pairs]
+    paired_rivals: dict[str, list[float]] = {}
+    for label, table, rival in (("torchrl", main_set, "torchrl"), ("torchrl_n100", small_set, "torchrl"),
+                                ("plain_loop", main_set, "plain"), ("plain_loop_n100", small_set, "plain")):
+        if rival in table:
+            got = pb.paired(table["ours"], table[rival], pairs, args.device)
+            paired_rivals[label] = [b.get(clock) / a.get(clock) for a, b in got]
+    bar.update(2)
 
     scaling: dict[str, list[dict]] = {}
     for key, values in sweeps.items():
@@ -134,16 +152,28 @@ def main(argv: list[str] | None = None) -> int:
 
     us_1000 = pb.per_transition_us(ours, base)
     us_100 = pb.per_transition_us(small_s["ours"]["best_s"], small)
+    def median(label: str) -> float | None:
+        return pb.spread(paired_rivals[label])["median"] if label in paired_rivals else None
+
     result = {
         "decisions_per_s": 1.0 / ours,
         "transitions_per_s": base.transitions / ours,
         "gflops": gflops,
         "matmul_peak_gflops": peak_gflops,
-        "fraction_of_peak": gflops / peak_gflops,
-        "speedup_vs_torchrl": ratio(main_s, "torchrl"),
-        "speedup_vs_torchrl_n100": ratio(small_s, "torchrl"),
-        "speedup_vs_plain_loop": ratio(main_s, "plain"),
-        "speedup_vs_plain_loop_n100": ratio(small_s, "plain"),
+        "fraction_of_peak": pb.spread(paired_peak)["median"],
+        "fraction_of_peak_spread": pb.spread(paired_peak),
+        "speedup_vs_torchrl": median("torchrl"),
+        "speedup_vs_torchrl_n100": median("torchrl_n100"),
+        "speedup_vs_plain_loop": median("plain_loop"),
+        "speedup_vs_plain_loop_n100": median("plain_loop_n100"),
+        "paired_spread": {label: pb.spread(v) for label, v in paired_rivals.items()},
+        "method": "paired: median over adjacent (planner, peak slice) or (ours, rival) timings; *_best_of: the "
+                  "best planner time over the best peak of two measurements minutes apart (sessions 1-5)",
+        "fraction_of_peak_best_of": gflops / peak_gflops,
+        "speedup_vs_torchrl_best_of": ratio(main_s, "torchrl"),
+        "speedup_vs_torchrl_n100_best_of": ratio(small_s, "torchrl"),
+        "speedup_vs_plain_loop_best_of": ratio(main_s, "plain"),
+        "speedup_vs_plain_loop_n100_best_of": ratio(small_s, "plain"),
         "us_per_transition_n1000": us_1000,
         "us_per_transition_n100": us_100,
         "per_transition_cost_ratio_n100_vs_n1000": us_100 / us_1000,
@@ -157,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
             "problem": vars(base), "flops_per_transition": flops, "device": args.device, "threads": args.threads,
             "clock": clock, "repeats": repeats, "quick": args.quick, "chunk": DEFAULT_CHUNK,
             "c_kernels": "loaded" if ckernels.load() is not None else ckernels.why_not(),
+            "kernel_build": ckernels.build_info(), "cpu_simd": ckernels.simd_flags(), "pairs": pairs,
             "model": "RSSM proprio, deter 200, stoch 30, hidden 200, reward head 230-200-200-1, action 1, random",
             "torch": torch.__version__, "python": platform.python_version(), "cpu": ckernels.cpu_model(),
             "cpu_count": os.cpu_count(), "loadavg_start": load_start, "loadavg_end": os.getloadavg(),
@@ -180,7 +211,10 @@ def _table(r: dict, main_s: dict, small_s: dict) -> str:
     lines = [
         f"PlaNet CEM (N=1000, H=12, I=10, K=100) on {s['device']}, {s['threads']} thread(s), clock={s['clock']}",
         f"  decisions/s {r['decisions_per_s']:.3f}   transitions/s {r['transitions_per_s']:,.0f}   "
-        f"{r['gflops']:.1f} GFLOP/s = {r['fraction_of_peak']:.3f} of the matmul peak {r['matmul_peak_gflops']:.1f}",
+        f"{r['gflops']:.1f} GFLOP/s; paired fraction of the matmul peak {r['fraction_of_peak']:.3f} (quartiles "
+        f"{r['fraction_of_peak_spread']['q1']:.3f}-{r['fraction_of_peak_spread']['q3']:.3f}, "
+        f"{r['fraction_of_peak_spread']['pairs']} pairs; best-of {r['fraction_of_peak_best_of']:.3f} of "
+        f"{r['matmul_peak_gflops']:.1f})",
         f"  speedup vs torchrl {_fmt(r['speedup_vs_torchrl'])} (N=100: {_fmt(r['speedup_vs_torchrl_n100'])})   "
         f"vs plain loop {_fmt(r['speedup_vs_plain_loop'])} (N=100: {_fmt(r['speedup_vs_plain_loop_n100'])})",
         f"  per transition: N=1000 {r['us_per_transition_n1000']:.2f} us, N=100 {r['us_per_transition_n100']:.2f} us "
