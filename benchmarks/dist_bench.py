@@ -1,6 +1,7 @@
 """Issue 17's figures: a 6-run sweep on 1 vs 2 workers, Ray's overhead, collection and sharded policy search.
 
     python benchmarks/dist_bench.py --work DIR --out benchmarks/dist/results.json [--quick]
+    python benchmarks/dist_bench.py --work DIR --out benchmarks/dist/sweep-1000.json --sweep-only --episode-steps 1000
 
 Everything runs through the scripts, as a user runs them, on a quiet machine (the load average is
 recorded before and after). Measured:
@@ -89,6 +90,9 @@ def main() -> int:
     p.add_argument("--work", type=Path, required=True, help="scratch folder for the runs (emptied first)")
     p.add_argument("--out", type=Path, required=True, help="the JSON to write")
     p.add_argument("--quick", action="store_true", help="smaller runs (a smoke test of this script)")
+    p.add_argument("--sweep-only", action="store_true", help="only the sweep's 1-vs-2-worker timing")
+    p.add_argument("--episode-steps", type=int, default=None,
+                   help="env steps of each sweep run's episode (default 504; 200 with --quick)")
     args = p.parse_args()
     shutil.rmtree(args.work, ignore_errors=True)
     args.work.mkdir(parents=True)
@@ -96,7 +100,7 @@ def main() -> int:
     result: dict[str, object] = {"command": "python benchmarks/dist_bench.py " + " ".join(sys.argv[1:]),
                                  "cpu": cpu(), "load_before": load_before}  # fmt: skip
 
-    episode_steps = 200 if args.quick else 504
+    episode_steps = args.episode_steps or (200 if args.quick else 504)
     grid = ["--job", "run-mpc", "--task", "cartpole-swingup", "--seed", *range(6)]
     flags = ["--", "--model", "sim", "--preset", "cpu", "--episodes", 1, "--episode-steps", episode_steps,
              "--rerun", "off"]  # fmt: skip
@@ -108,6 +112,8 @@ def main() -> int:
     result["sweep"] = {"grid": "run-mpc cartpole-swingup cem seeds 0-5, --model sim --preset cpu, 1 episode of "
                                f"{episode_steps} env steps", **sweep}  # fmt: skip
     result["ray_overhead"] = ray_overhead()
+    if args.sweep_only:
+        return write(args.out, result)
 
     episodes = 4 if args.quick else 16
     collection = {}
@@ -143,11 +149,15 @@ def main() -> int:
                   projected_speedup_32=t1 / t32)
     result["policy_search"] = {"task": "walker-walk", "population": population, "rollouts": 4,
                                "horizon": 100 if args.quick else 250, **search}  # fmt: skip
+    return write(args.out, result)
+
+
+def write(out: Path, result: dict[str, object]) -> int:
     result["load_after"] = os.getloadavg()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".tmp")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".tmp")
     tmp.write_text(json.dumps(result, indent=2) + "\n")
-    os.replace(tmp, args.out)
+    os.replace(tmp, out)
     print(json.dumps(result, indent=2))
     return 0
 
