@@ -359,13 +359,8 @@ class EpisodeStore:
         """
         arrays = self._arrays(episode)
         steps = len(arrays["reward"]) - 1
-        fd, tmp = tempfile.mkstemp(dir=self.root, prefix=".episode-", suffix=".npz.tmp")
+        tmp = self._write_temp(arrays)
         try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez_compressed(f, **arrays)
-                f.flush()
-                os.fchmod(f.fileno(), atomic.FILE_MODE)
-                os.fsync(f.fileno())
             with _locked(self.root):
                 entries = self.entries()
                 index = entries[-1].index + 1 if entries else 0
@@ -387,13 +382,8 @@ class EpisodeStore:
         arrays = self._arrays(episode)
         steps = len(arrays["reward"]) - 1
         path = self.root / f"episode-{int(index):06d}-{steps}.npz"
-        fd, tmp = tempfile.mkstemp(dir=self.root, prefix=".episode-", suffix=".npz.tmp")
+        tmp = self._write_temp(arrays)
         try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez_compressed(f, **arrays)
-                f.flush()
-                os.fchmod(f.fileno(), atomic.FILE_MODE)
-                os.fsync(f.fileno())
             with _locked(self.root):
                 other = [e.path for e in self.entries() if e.index == int(index) and e.path != path]
                 if other:
@@ -404,6 +394,20 @@ class EpisodeStore:
         finally:
             Path(tmp).unlink(missing_ok=True)
         return path
+
+    def _write_temp(self, arrays: Mapping[str, np.ndarray]) -> str:
+        """``arrays`` compressed into a hidden temp file in the folder, fsynced (every reader ignores it)."""
+        fd, tmp = tempfile.mkstemp(dir=self.root, prefix=".episode-", suffix=".npz.tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez_compressed(f, **arrays)
+                f.flush()
+                os.fchmod(f.fileno(), atomic.FILE_MODE)
+                os.fsync(f.fileno())
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return tmp
 
     def _arrays(self, episode: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         """``episode``'s arrays, floats cast to float32, checked against the layout."""
