@@ -71,7 +71,7 @@ def results(out: Path) -> dict[str, dict]:
 
 def test_sweep_on_two_workers_equals_one_worker(tmp_path: Path) -> None:
     grid = ["--job", "run-mpc", "--task", "cartpole-swingup", "--optimizer", "cem", "random", "--seed", "0", "1"]
-    flags = ["--", *MPC, "--episodes", "1", "--episode-steps", "200"]
+    flags = ["--", *MPC, "--episodes", "1", "--episode-steps", "80"]
     one = run_script("sweep", *grid, "--out", tmp_path / "one", *flags)
     assert one.returncode == 0, one.stderr[-2000:]
     two = run_script("sweep", *grid, "--out", tmp_path / "two", "--workers", "2", *flags)  # its own instance

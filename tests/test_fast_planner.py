@@ -394,13 +394,16 @@ def test_the_loaded_build_follows_this_cpus_flags() -> None:
 
 
 @pytest.mark.skipif(platform.machine() != "x86_64" or ckernels.compiler() is None, reason="x86 -march targets")
-@pytest.mark.parametrize("march, path", [("sapphirerapids", "avx512 MR=12 MR_GRU=6"), ("icelake-server",
-                         "avx512 MR=12 MR_GRU=6"), ("znver3", "avx2 MR=2 MR_GRU=2"), ("x86-64", "portable-16-byte MR=2 MR_GRU=2")])
+@pytest.mark.parametrize("march, path", [
+    ("sapphirerapids", "avx512 MR=12 MR_GRU=6"), ("icelake-server", "avx512 MR=12 MR_GRU=6"),
+    ("znver3", "avx2 MR=2 MR_GRU=2"), ("x86-64", "portable-16-byte MR=2 MR_GRU=2"),
+])
 def test_the_build_for_each_cpu_kind_picks_its_path(march: str, path: str, tmp_path) -> None:  # noqa: ANN001
     """Compiled (not run) for other CPUs: the path follows the target's flags, so no CPU gets a path it lacks."""
     flags = [f for f in ckernels.FLAGS if f != "-march=native"]
     so = tmp_path / f"{march}.so"
-    done = subprocess.run([ckernels.compiler(), *flags, f"-march={march}", "-o", str(so), str(ckernels.SOURCE)],
+    # -O0 last: the path is chosen by the preprocessor, and an unoptimized compile takes a fraction of the time.
+    done = subprocess.run([ckernels.compiler(), *flags, f"-march={march}", "-O0", "-o", str(so), str(ckernels.SOURCE)],
                           capture_output=True, text=True, timeout=120)  # fmt: skip
     assert done.returncode == 0, done.stderr[-1000:]
     assert path.encode() + b"\0" in so.read_bytes(), f"{march}: the build does not name {path!r}"
