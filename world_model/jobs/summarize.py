@@ -30,13 +30,19 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--budgets", default="25000,50000,100000", help="env-step budgets for curves (comma separated)")
     p.add_argument("--out", type=Path, default=None, help="folder for summary.md/json/png")
     args = p.parse_args(argv)
-    try:
-        args.budgets = [int(b) for b in args.budgets.split(",") if b.strip()]
-    except ValueError:
-        raise UsageError(f"--budgets: expected comma-separated integers, got {args.budgets!r}") from None
-    if not args.budgets or min(args.budgets) < 1:
-        raise UsageError(f"--budgets: expected positive integers, got {args.budgets}")
+    args.budgets = parse_budgets(args.budgets)
     return args
+
+
+def parse_budgets(text: str) -> list[int]:
+    """``--budgets 25000,50000``: positive integers, comma separated; UsageError otherwise."""
+    try:
+        budgets = [int(b) for b in text.split(",") if b.strip()]
+    except ValueError:
+        raise UsageError(f"--budgets: expected comma-separated integers, got {text!r}") from None
+    if not budgets or min(budgets) < 1:
+        raise UsageError(f"--budgets: expected positive integers, got {budgets}")
+    return budgets
 
 
 def fmt(mean: float, stderr: float | None) -> str:

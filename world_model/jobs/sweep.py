@@ -140,13 +140,9 @@ def _run(args: argparse.Namespace, runs: list, optimizers: list[str], budgets: l
 def _budgets(args: argparse.Namespace) -> list[int] | None:
     """The curve table's env-step budgets: --budgets, else summarize's defaults plus the runs' --env-steps."""
     if args.budgets is not None:
-        try:
-            values = [int(b) for b in args.budgets.split(",") if b.strip()]
-        except ValueError:
-            raise UsageError(f"--budgets: expected comma-separated integers, got {args.budgets!r}") from None
-        if not values or min(values) < 1:
-            raise UsageError(f"--budgets: expected positive integers, got {args.budgets!r}")
-        return values
+        from world_model.jobs.summarize import parse_budgets
+
+        return parse_budgets(args.budgets)
     if args.job != "train-agent" or "--env-steps" not in args.passthrough:
         return None
     try:
