@@ -25,6 +25,9 @@ from data.store import EpisodeStore
 
 MPC = ["--model", "sim", "--preset", "tiny", "--rerun", "off"]
 
+#: Under ``pytest -n 2`` these tests share one xdist worker, so that one Ray instance serves them all.
+pytestmark = pytest.mark.xdist_group("ray")
+
 
 @pytest.fixture(scope="session")
 def ray_address() -> Iterator[str]:

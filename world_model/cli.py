@@ -190,10 +190,25 @@ TRAIN_FLAGS: tuple[tuple[str, Callable[[str], Any], str], ...] = (
 
 
 def add_train_config_args(p: argparse.ArgumentParser) -> None:
-    """``--batch --length --free-nats --free-nats-mode --kl-balance``: override the preset's TrainConfig fields."""
+    """``--batch --length --free-nats --free-nats-mode --kl-balance``: override the preset's TrainConfig fields;
+    ``--value on|off``: its RSSMConfig's value head (``model_config_from_args``)."""
     g = p.add_argument_group("training (default: the preset's)")
     for name, kind, text in TRAIN_FLAGS:
         g.add_argument("--" + name.replace("_", "-"), type=kind, default=None, help=text)
+    g.add_argument("--value", choices=("on", "off"), default=None,
+                   help="a value head, learned by TD(lambda) and added at the planning horizon's end")
+
+
+def model_config_from_args(args: argparse.Namespace, config: Any, resumed_from: Path | None = None) -> Any:
+    """The preset's RSSMConfig with ``--value`` applied; resuming (``resumed_from``, ``config`` the run's),
+    a ``--value`` other than the run's is refused."""
+    given = getattr(args, "value", None)
+    if given is None:
+        return config
+    if resumed_from is not None:
+        refuse_changed("--value", given, "on" if config.value else "off", resumed_from)
+        return config
+    return dataclasses.replace(config, value=given == "on")
 
 
 def train_config_from_args(args: argparse.Namespace, config: Any, resumed_from: Path | None = None) -> Any:

@@ -143,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     repeat, S, C = env.action_repeat, args.seed_episodes, args.updates_per_episode
     model_config, config = PRESETS[args.preset].model, PRESETS[args.preset].train
     config = _cli.train_config_from_args(args, config)
+    model_config = _cli.model_config_from_args(args, model_config)
     if env.max_decisions + 1 < config.length:
         raise UsageError(f"--episode-steps {args.episode_steps} gives {env.max_decisions} decisions per episode; "
                          f"preset {args.preset} trains on sequences of {config.length} rows, so give at least "
@@ -221,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
                                  lambda c: _cli.train_config_from_args(args, c, resumed_from=out))
             except CheckpointError as e:
                 raise RunError(f"cannot resume from {ckpt}: {e}") from None
+            _cli.model_config_from_args(args, run.model_config, resumed_from=out)
             del payload
         else:
             observations = [store.load(i)["obs"] for i in store.indices()[:S]] if spec.obs_kind == "proprio" else []

@@ -195,7 +195,7 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
         episodes = [store.load(i) for i in train_idx]
         reward_const = float(np.concatenate([ep["reward"] for ep in episodes]).mean())
         observations = [ep["obs"] for ep in episodes] if spec.obs_kind == "proprio" else []
-        run = new_run(PRESETS[preset].model, config, spec, seed, device, observations)
+        run = new_run(_cli.model_config_from_args(args, PRESETS[preset].model), config, spec, seed, device, observations)
         del episodes, observations
         start, skipped, block, val_count = 0, 0, args.checkpoint_every, args.val_batches
         truncate_metrics(out / METRICS, 0)
@@ -215,6 +215,7 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
         if missing:
             raise UsageError(f"--data {args.data} lacks episodes {missing[:5]} the run in {out} was trained on")
         run = resume_run(payload, ckpt, device, lambda c: _cli.train_config_from_args(args, c, resumed_from=out))
+        _cli.model_config_from_args(args, run.model_config, resumed_from=out)
         config = run.config
         start, skipped, block, reward_const = run.step, extra["skipped"], extra["block"], extra["reward_const"]
         val_count = extra["val_batches"]  # the run's own validation set, whatever --val-batches says now

@@ -41,13 +41,15 @@ class LatentEvaluator:
         state: the belief ``[E]`` (deter ``[E, D]``, stoch ``[E, S]``); E = 1 for one environment.
         horizon: H, steps per candidate.
         particles: m, imagined rollouts per candidate (sampled prior states), averaged.
-        discount: γ; the return is Σ_t γ^t r̂_{t+1}.
+        discount: γ; the return is Σ_t γ^t r̂_{t+1} (+ γ^H V(s_H) with a value head).
         sample: sample the prior's stochastic state (PlaNet); False follows its mean (needs m = 1).
         seed: seeds the evaluator's own generator for the sampling noise.
         fast: imagine with ``world_model.learned.fast`` (same results up to float rounding); False: ``RSSM.imagine``.
         chunk: rows imagined at a time on the fast path's eager (torch) path (None: all at once).
         kernels: the fast path's C path on the CPU (``world_model.learned.ckernels``): None when it builds here,
             False never (eager torch).
+        value: add γ^H V(s_H), the model's value head at the last imagined state, when the model has one
+            (``RSSMConfig.value``); False scores by the imagined rewards alone.
     """
 
     def __init__(
@@ -62,6 +64,7 @@ class LatentEvaluator:
         fast: bool = True,
         chunk: int | None = DEFAULT_CHUNK,
         kernels: bool | None = None,
+        value: bool = True,
     ) -> None:
         if horizon < 1 or particles < 1:
             raise ValueError(f"horizon and particles must be >= 1, got {horizon}, {particles}")
@@ -73,6 +76,7 @@ class LatentEvaluator:
         self.state = state
         self.horizon, self.particles, self.discount, self.sample = int(horizon), int(particles), discount, sample
         self.fast, self.chunk, self.kernels = fast, chunk, kernels
+        self.value = bool(value) and model.value_head is not None
         self.shape: tuple[int, ...] = (self.horizon, model.action_dim)
         self.generator = torch.Generator(device=model.device)
         self.generator.manual_seed(int(seed))
@@ -106,9 +110,13 @@ class LatentEvaluator:
         actions = candidates.to(dev, torch.float32).reshape(e, n, 1, H, A).expand(e, n, m, H, A).reshape(-1, H, A)
         start = LatentState(*(x.to(dev)[:, None, None].expand(e, n, m, x.shape[-1]).reshape(e * n * m, -1)
                               for x in self.state))  # fmt: skip
-        states, rewards = self._imagine(start, actions, keep_states=decode)
+        states, rewards = self._imagine(start, actions, keep_states=decode or self.value)
         rewards = rewards.reshape(e, n, m, H)
         per_particle = (rewards * self._weights).sum(-1)  # [e, n, m]
+        if self.value:
+            assert states is not None
+            last = LatentState(states.deter[:, -1], states.stoch[:, -1])
+            per_particle = per_particle + self.discount**H * self.model.value(last).reshape(e, n, m)
         returns = per_particle.mean(-1)
         stderr = per_particle.std(-1, correction=1) / math.sqrt(m) if m > 1 else None
         shown = None

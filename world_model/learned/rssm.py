@@ -64,6 +64,9 @@ class RSSMConfig:
     """Width of the proprio encoder's embedding (pixels: fixed by the conv stack, 32 * depth)."""
     depth: int = 32
     """Channel multiplier of the pixel conv stack (32 gives 32-64-128-256 and a 1024 embedding)."""
+    value: bool = False
+    """A value head V(s) (the reward head's shape) that planning adds at the horizon's end: the return
+    the data's policy earned after state s, learned by TD(λ) on the filtered states (``TrainConfig.value_*``)."""
 
 
 class LatentState(NamedTuple):
@@ -140,6 +143,7 @@ class RSSM(nn.Module):
         min_std: float = 0.1,
         embed: int = 200,
         depth: int = 32,
+        value: bool = False,
     ) -> None:
         super().__init__()
         if obs_kind not in OBS_KINDS:
@@ -170,12 +174,14 @@ class RSSM(nn.Module):
         norm_shape = obs_shape if obs_kind == "proprio" else (1,)
         self.register_buffer("obs_mean", torch.zeros(norm_shape))
         self.register_buffer("obs_std", torch.ones(norm_shape))
+        # Last, so that the other layers draw the same initial weights with or without it.
+        self.value_head: nn.Module | None = mlp(feat, hidden, layers, 1) if value else None
 
     @classmethod
     def from_config(cls, config: RSSMConfig, obs_kind: str, obs_shape: tuple[int, ...], action_dim: int) -> RSSM:
         return cls(
             obs_kind, obs_shape, action_dim, deter=config.deter, stoch=config.stoch, hidden=config.hidden,
-            layers=config.layers, min_std=config.min_std, embed=config.embed, depth=config.depth,
+            layers=config.layers, min_std=config.min_std, embed=config.embed, depth=config.depth, value=config.value,
         )  # fmt: skip
 
     @property
@@ -221,6 +227,17 @@ class RSSM(nn.Module):
         return self.reward_head(states.features()).squeeze(-1)
 
     # ------------------------------------------------------------------ transition
+    def value(self, states: LatentState) -> Tensor:
+        """Predicted return ``[*B]`` after each state (``RSSMConfig.value``; ValueError without the head)."""
+        if self.value_head is None:
+            raise ValueError("this RSSM has no value head (RSSMConfig.value=False)")
+        return self.value_head(states.features()).squeeze(-1)
+
+    def model_parameters(self) -> list[nn.Parameter]:
+        """Every parameter but the value head's (the world model proper: its gradient norm is clipped apart)."""
+        skip = set() if self.value_head is None else {id(p) for p in self.value_head.parameters()}
+        return [p for p in self.parameters() if id(p) not in skip]
+
     def initial_state(self, batch: int, device: torch.device | str | None = None) -> LatentState:
         """The all-zero state ``[batch]`` that precedes row 0 of an episode."""
         device = self.device if device is None else device

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from world_model.learned.rssm import RSSM, Gaussian, kl_divergence
+from world_model.learned.rssm import RSSM, Gaussian, LatentState, kl_divergence
 
 NONFINITE_POLICIES = ("stop", "skip")
 FREE_NATS_MODES = ("step", "mean")
@@ -53,6 +53,12 @@ class TrainConfig:
     balancing); 0.5 is PlaNet's plain KL. The loss's value is the same clamped KL for every α."""
     reward_scale: float = 10.0
     """Weight of the reward term (PlaNet's official code uses 10)."""
+    value_discount: float = 0.99
+    """γ of the value head's return (per decision; only models with ``RSSMConfig.value`` use the value fields)."""
+    value_lambda: float = 0.95
+    """λ of its TD(λ) targets: 1 is the sequence's discounted reward sum bootstrapped at its end, 0 one-step TD."""
+    value_scale: float = 1.0
+    """Weight of the value term."""
     openloop_horizon: int = 12
     """Steps rewards are predicted open loop in validation (PlaNet's planning horizon)."""
     on_nonfinite: str = "stop"
@@ -111,7 +117,34 @@ def elbo(
     reward_nll = 0.5 * (model.reward(out.states) - reward).pow(2).mean()
     kl = kl_divergence(out.posterior, out.prior).mean()
     loss = obs_nll + config.reward_scale * reward_nll + config.kl_scale * kl_term(out.posterior, out.prior, config)
-    return loss, {"loss": loss, "obs_nll": obs_nll, "reward_nll": reward_nll, "kl": kl}
+    parts = {"obs_nll": obs_nll, "reward_nll": reward_nll, "kl": kl}
+    if model.value_head is not None:
+        parts["value_loss"] = value_loss(model, out.states.detach(), reward, config)
+        loss = loss + config.value_scale * parts["value_loss"]
+    return loss, {"loss": loss, **parts}
+
+
+def lambda_returns(reward: Tensor, value: Tensor, discount: float, lam: float) -> Tensor:
+    """TD(λ) targets ``[B, L - 1]`` for the states 0..L-2 of sequences ``[B, L]``: G_{L-1} = V_{L-1} and
+    G_t = r_{t+1} + γ((1 − λ) V_{t+1} + λ G_{t+1}), where r_{t+1} (``reward[:, t + 1]``) is the reward of the
+    action that left state t (the episode layout of ``rssm``)."""
+    B, L = reward.shape
+    assert tuple(value.shape) == (B, L), f"value must be [B, L] = [{B}, {L}], got {list(value.shape)}"
+    out = torch.empty(B, L - 1, dtype=value.dtype, device=value.device)
+    g = value[:, -1]
+    for t in range(L - 2, -1, -1):
+        g = reward[:, t + 1] + discount * ((1.0 - lam) * value[:, t + 1] + lam * g)
+        out[:, t] = g
+    return out
+
+
+def value_loss(model: RSSM, states: LatentState, reward: Tensor, config: TrainConfig) -> Tensor:
+    """0.5 · squared error of V(s_t) against its TD(λ) targets (no gradient through the targets), over the
+    (detached) filtered states ``[B, L]`` of a training batch: the value of the policy that collected the data."""
+    v = model.value(states)
+    with torch.no_grad():
+        target = lambda_returns(reward, v.detach(), config.value_discount, config.value_lambda)
+    return 0.5 * (v[:, :-1] - target).pow(2).mean()
 
 
 def kl_term(posterior: Gaussian, prior: Gaussian, config: TrainConfig) -> Tensor:
@@ -167,7 +200,10 @@ def train_step(
     loss, parts = elbo(model, obs, action, reward, config, generator)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
-    norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+    # The value head's gradient is clipped on its own, so that it never scales the world model's.
+    norm = torch.nn.utils.clip_grad_norm_(model.model_parameters(), config.grad_clip)
+    if model.value_head is not None:
+        torch.nn.utils.clip_grad_norm_(model.value_head.parameters(), config.grad_clip)
     names = [*parts, "grad_norm"]
     values = dict(zip(names, torch.stack([*[p.detach() for p in parts.values()], norm]).tolist(), strict=True))
     finite = all(math.isfinite(v) for v in values.values())
