@@ -195,7 +195,8 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
         episodes = [store.load(i) for i in train_idx]
         reward_const = float(np.concatenate([ep["reward"] for ep in episodes]).mean())
         observations = [ep["obs"] for ep in episodes] if spec.obs_kind == "proprio" else []
-        run = new_run(_cli.model_config_from_args(args, PRESETS[preset].model), config, spec, seed, device, observations)
+        model_config = _cli.model_config_from_args(args, PRESETS[preset].model)
+        run = new_run(model_config, config, spec, seed, device, observations)
         del episodes, observations
         start, skipped, block, val_count = 0, 0, args.checkpoint_every, args.val_batches
         truncate_metrics(out / METRICS, 0)
