@@ -4,18 +4,30 @@ from __future__ import annotations
 
 import csv
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import pytest
 from conftest import ROOT, one_line_error, run_script
 
 from data.store import EpisodeStore
 
 ARGS = ["--task", "cartpole-swingup", "--episode-steps", 160, "--seed-episodes", 2, "--updates-per-episode", 8,
-        "--eval-every", 480, "--preset", "tiny", "--rerun", "off"]
+        "--eval-every", 480, "--preset", "tiny", "--rerun", "off", "--threads", 1]
+
+
+@pytest.fixture(scope="module")
+def whole(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One uninterrupted 800-env-step run by the script, the reference the resumed runs must equal (read only:
+    a test that writes to it works on a copy)."""
+    out = tmp_path_factory.mktemp("agent") / "whole"
+    r = run_script("train_agent", *ARGS, "--env-steps", 800, "--out", out)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return out
 
 
 def curve(out: Path) -> list[dict[str, str]]:
@@ -23,10 +35,9 @@ def curve(out: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-def test_online_loop_end_to_end(tmp_path: Path) -> None:
+def test_online_loop_end_to_end(whole: Path, tmp_path: Path) -> None:
     out = tmp_path / "agent"
-    r = run_script("train_agent", *ARGS, "--env-steps", 800, "--out", out)
-    assert r.returncode == 0, r.stderr[-2000:]
+    shutil.copytree(whole, out)
     rows = curve(out)
     assert [int(x["env_steps"]) for x in rows] == [160, 320, 480, 640, 800]
     assert [int(x["episodes"]) for x in rows] == [1, 2, 3, 4, 5]
@@ -43,11 +54,8 @@ def test_online_loop_end_to_end(tmp_path: Path) -> None:
     assert again.returncode == 0 and len(curve(out)) == 5
 
 
-def test_resume_after_kill_matches_uninterrupted(tmp_path: Path) -> None:
+def test_resume_after_kill_matches_uninterrupted(whole: Path, tmp_path: Path) -> None:
     """SIGKILL mid-run, resume: the dataset and curve equal an uninterrupted run's (same seed)."""
-    whole = tmp_path / "whole"
-    assert run_script("train_agent", *ARGS, "--env-steps", 800, "--out", whole).returncode == 0
-
     out = tmp_path / "killed"
     cmd = [sys.executable, str(ROOT / "scripts" / "train_agent.py"), *map(str, ARGS), "--env-steps", "800",
            "--out", str(out)]
@@ -89,9 +97,9 @@ def test_sigint_exits_cleanly(tmp_path: Path) -> None:
     assert EpisodeStore.open(out / "data").num_episodes == 6 >= n
 
 
-def test_the_online_loop_runs_in_process_and_continues_a_shorter_run_exactly(tmp_path: Path) -> None:
+def test_the_online_loop_runs_in_process_and_continues_a_shorter_run_exactly(whole: Path, tmp_path: Path) -> None:
     """The loop as a library call (world_model.jobs.train_agent.main, what a sweep runs in process): 480 env
-    steps then --resume to 800 gives the curve and dataset of one uninterrupted 800-step call."""
+    steps then --resume to 800 gives the curve and dataset of the script's uninterrupted 800-step run."""
     import torch
 
     from world_model.jobs.train_agent import main
@@ -99,14 +107,13 @@ def test_the_online_loop_runs_in_process_and_continues_a_shorter_run_exactly(tmp
     threads = torch.get_num_threads()
     try:
         args = [str(a) for a in ARGS]
-        assert main([*args, "--env-steps", "800", "--out", str(tmp_path / "whole"), "--threads", "1"]) == 0
-        assert main([*args, "--env-steps", "480", "--out", str(tmp_path / "part"), "--threads", "1"]) == 0
-        assert main([*args, "--env-steps", "800", "--out", str(tmp_path / "part"), "--threads", "1", "--resume"]) == 0
+        assert main([*args, "--env-steps", "480", "--out", str(tmp_path / "part")]) == 0
+        assert main([*args, "--env-steps", "800", "--out", str(tmp_path / "part"), "--resume"]) == 0
     finally:
         torch.set_num_threads(threads)
     strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]  # noqa: E731
-    assert strip(curve(tmp_path / "part")) == strip(curve(tmp_path / "whole"))
-    a, b = EpisodeStore.open(tmp_path / "whole" / "data"), EpisodeStore.open(tmp_path / "part" / "data")
+    assert strip(curve(tmp_path / "part")) == strip(curve(whole))
+    a, b = EpisodeStore.open(whole / "data"), EpisodeStore.open(tmp_path / "part" / "data")
     assert a.indices() == b.indices()
     for i in a.indices():
         assert all((a.load(i)[k] == b.load(i)[k]).all() for k in a.load(i))
