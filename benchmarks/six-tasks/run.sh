@@ -4,7 +4,9 @@
 # 10 fresh episodes with run-mpc (same preset) and a video of the first; then the summary into
 # benchmarks/six-tasks/ (curves, results, table, figure, the shipped weights of seed 0).
 #
-#   bash benchmarks/six-tasks/run.sh RUNS [WORKERS]        (TASKS="..." SEEDS="..." to run a part)
+#   bash benchmarks/six-tasks/run.sh RUNS [WORKERS]        (TASKS="..." SEEDS="..." to run a part;
+#                                                          TRAIN_FLAGS="--value on" adds train-agent flags
+#                                                          for every task: a grid keeps the flags it began with)
 #
 # Every step is idempotent: run it again after a kill and the grid continues (finished runs skipped,
 # unfinished train-agent runs resumed bit for bit).
@@ -13,10 +15,11 @@ RUNS=${1:?usage: run.sh RUNS [WORKERS]}
 WORKERS=${2:-2}
 TASKS=${TASKS:-"cartpole-swingup reacher-easy cheetah-run finger-spin ball_in_cup-catch walker-walk"}
 SEEDS=${SEEDS:-"0 1 2"}
+read -r -a TRAIN_FLAGS <<< "${TRAIN_FLAGS:-}"
 HERE=$(cd "$(dirname "$0")" && pwd)
 # shellcheck disable=SC2086
 python scripts/sweep.py --job train-agent --task $TASKS --seed $SEEDS --workers "$WORKERS" --out "$RUNS/train" \
-    -- --env-steps 100000 --preset cpu --rerun off || true   # a failed run is reported; the rest goes on
+    -- --env-steps 100000 --preset cpu --rerun off "${TRAIN_FLAGS[@]}" || true   # a failed run is reported; the rest goes on
 # Evaluate only finished models (a run in progress has a latest.pt too).
 for task in $TASKS; do
   finished=""
