@@ -35,6 +35,24 @@ def test_grid_expands_with_placeholders_and_refuses_the_sweeps_own_flags(tmp_pat
         sweep.expand_grid("run-mpc", ["cartpole-swingup"], ["cem"], [0], ["--model", "{nope}"], tmp_path)
 
 
+def test_progress_shows_a_running_train_agent_runs_steps_and_latest_evaluation(tmp_path: Path) -> None:
+    agent, mpc = (sweep.expand_grid(job, ["walker-walk"], ["cem"], [2], [], tmp_path / job)[0]
+                  for job in ("train-agent", "run-mpc"))  # fmt: skip
+    assert sweep.progress(agent) is None  # not started
+    Path(agent.folder).mkdir(parents=True)
+    curve = Path(agent.folder) / "curve.csv"
+    header = "env_steps,episodes,train_return,eval_return,loss,val_reward_mse_openloop,wall_s\n"
+    curve.write_text(header)
+    assert sweep.progress(agent) is None  # no row yet
+    curve.write_text(header + "1000,1,40.0,,,,3.0\n")
+    assert sweep.progress(agent) == "walker-walk/s2 1k eval -"
+    curve.write_text(header + "1000,1,40.0,,,,3.0\n42000,42,180.5,213.4,3.1,0.01,900.0\n43000,43,190.0,,3.0,0.02,990\n")
+    assert sweep.progress(agent) == "walker-walk/s2 43k eval 213"
+    Path(mpc.folder).mkdir(parents=True)
+    (Path(mpc.folder) / "curve.csv").write_text(header + "1000,1,40.0,,,,3.0\n")
+    assert sweep.progress(mpc) is None  # only train-agent runs have a curve to show
+
+
 def test_grid_runs_skips_finished_runs_and_restarts_unfinished_ones(tmp_path: Path) -> None:
     out = tmp_path / "sweep"
     args = ["--job", "run-mpc", "--task", "cartpole-swingup", "--optimizer", "cem", "random", "--seed", "0",

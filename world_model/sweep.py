@@ -150,6 +150,25 @@ def final_return(run: Run) -> float | None:
     return None if value is None else float(value)
 
 
+def progress(run: Run) -> str | None:
+    """A running train-agent run's latest row, ``TASK/sSEED 42k eval 213`` (steps reached, the latest loop
+    evaluation so far), from its ``curve.csv``; None for other jobs or before the first row."""
+    if run.job != "train-agent":
+        return None
+    try:
+        lines = (Path(run.folder) / "curve.csv").read_text().splitlines()
+    except OSError:
+        return None
+    rows = [line.split(",") for line in lines[1:] if line]
+    if not rows:
+        return None
+    header = lines[0].split(",")
+    steps, evals = header.index("env_steps"), header.index("eval_return")
+    last_eval = next((r[evals] for r in reversed(rows) if len(r) > evals and r[evals]), None)
+    shown = "-" if last_eval is None else f"{float(last_eval):.0f}"
+    return f"{run.task}/s{run.seed} {int(rows[-1][steps]) // 1000}k eval {shown}"
+
+
 def set_aside(run: Run) -> Path:
     """Move an unfinished run's folder to ``OUT/_partial/TASK/OPTIMIZER/sSEED-N`` (N the first free number)."""
     folder = Path(run.folder)

@@ -15,8 +15,10 @@ Running it again continues the grid: finished runs are skipped. Exit code 1 if a
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
+import threading
 from pathlib import Path
 
 from world_model import cli  # noqa: F401  (first: sets MUJOCO_GL before mujoco is imported)
@@ -75,6 +77,10 @@ def main(argv: list[str] | None = None) -> int:
             cluster.stop()
 
 
+#: Seconds between refreshes of the running runs' progress on the sweep's bar.
+REFRESH_S = 30.0
+
+
 def _run(args: argparse.Namespace, runs: list, optimizers: list[str], budgets: list[int] | None, ray: object) -> int:
     from tqdm import tqdm
 
@@ -87,16 +93,23 @@ def _run(args: argparse.Namespace, runs: list, optimizers: list[str], budgets: l
     failures: list[tuple[sweep.Run, sweep.Outcome]] = []
     bar = tqdm(total=len(runs), initial=counts["done"], unit="run", desc=f"sweep {args.job}", dynamic_ncols=True)
 
+    running: list[sweep.Run] = []
+    lock = threading.Lock()
+
     def show() -> None:
-        bar.set_postfix(done=counts["done"], running=counts["running"], failed=counts["failed"],
-                        waiting=len(runs) - sum(counts.values()))  # fmt: skip
+        with lock:
+            now = [p for p in map(sweep.progress, running) if p is not None]  # train-agent: steps, latest eval
+            bar.set_postfix_str(f"done={counts['done']}, running={counts['running']}, failed={counts['failed']}, "
+                                f"waiting={len(runs) - sum(counts.values())}" + "".join(f" | {p}" for p in now))
 
     def on_start(run: sweep.Run) -> None:
         counts["running"] += 1
+        running.append(run)
         show()
 
     def on_done(run: sweep.Run, outcome: sweep.Outcome) -> None:
         counts["running"] -= 1
+        running.remove(run)
         if outcome.status == "failed":
             counts["failed"] += 1
             failures.append((run, outcome))
@@ -114,7 +127,15 @@ def _run(args: argparse.Namespace, runs: list, optimizers: list[str], budgets: l
         if run not in todo:
             bar.write(f"{run.key}: finished before, skipped (return {sweep.final_return(run)})")
     show()
-    with bar:
+    stop = threading.Event()
+
+    def refresh() -> None:  # the running runs' progress, between their starts and ends
+        while not stop.wait(REFRESH_S):
+            show()
+
+    threading.Thread(target=refresh, daemon=True).start()
+    with bar, contextlib.ExitStack() as stack:
+        stack.callback(stop.set)
         if ray is not None:
             from world_model.dist import sweep_tasks
 
