@@ -390,13 +390,16 @@ def test_the_loaded_build_follows_this_cpus_flags() -> None:
         assert info["path"] != "avx512"
     else:
         assert info["path"] == expect, info
-    assert (info["mr"], info["mr_gru"]) == ((12, 6) if info["path"] == "avx512" else (2, 2)), info
+    tiles = {"avx512": (12, 6, 2, 12), "avx2": (6, 2, 1, 2), "avx": (6, 2, 1, 2)}.get(info["path"], (2, 2, 2, 2))
+    assert (info["mr"], info["mr_gru"], info["dense_nv"], info["mr_pair"]) == tiles, info
 
 
 @pytest.mark.skipif(platform.machine() != "x86_64" or ckernels.compiler() is None, reason="x86 -march targets")
 @pytest.mark.parametrize("march, path", [
-    ("sapphirerapids", "avx512 MR=12 MR_GRU=6"), ("icelake-server", "avx512 MR=12 MR_GRU=6"),
-    ("znver3", "avx2 MR=2 MR_GRU=2"), ("x86-64", "portable-16-byte MR=2 MR_GRU=2"),
+    ("sapphirerapids", "avx512 MR=12 MR_GRU=6 DENSE_NV=2 MR_PAIR=12"),
+    ("icelake-server", "avx512 MR=12 MR_GRU=6 DENSE_NV=2 MR_PAIR=12"),
+    ("znver3", "avx2 MR=6 MR_GRU=2 DENSE_NV=1 MR_PAIR=2"),
+    ("x86-64", "portable-16-byte MR=2 MR_GRU=2 DENSE_NV=2 MR_PAIR=2"),
 ])
 def test_the_build_for_each_cpu_kind_picks_its_path(march: str, path: str, tmp_path) -> None:  # noqa: ANN001
     """Compiled (not run) for other CPUs: the path follows the target's flags, so no CPU gets a path it lacks."""

@@ -128,6 +128,15 @@ static inline v16 vfmav(v16 c, v16 a, v16 b) { return c + a * b; }
  * rows measured 8 % faster there than 4; -DMR=, -DMR_GRU= override them). */
 #if defined(__AVX__)
 #define VPARTS 2
+/* Dense layers one 16-column block at a time, 6 rows (BLIS's Haswell shape): 6 x 2 ymm accumulators, 2 weight
+ * ymm and a broadcast fill 15 of the 16 registers, where 2 rows x 32 columns held 8 accumulators, FMA latency
+ * x pipes on Zen 3 with no slack (17 % fewer cycles in those layers there). The prior's output layer needs
+ * both 16-column halves of a block at once, so it keeps 2-row tiles (MR_PAIR). */
+#ifndef MR
+#define MR 6
+#endif
+#define DENSE_NV 1
+#define MR_PAIR 2
 #else
 #define VPARTS 4 /* SSE / NEON: 16-byte vectors */
 #endif
@@ -165,6 +174,13 @@ static inline v16 load16(const float *p) {
 static inline void store16(float *p, v16 v) {
     for (int i = 0; i < VPARTS; i++) memcpy(p + i * (VL / VPARTS), &v.p[i], sizeof v.p[i]);
 }
+#endif
+
+#ifndef DENSE_NV
+#define DENSE_NV 2 /* column blocks per dense micro-tile (1 or 2) */
+#endif
+#ifndef MR_PAIR
+#define MR_PAIR MR /* rows per tile of the prior's output layer, which takes two column blocks at once */
 #endif
 
 #if defined(__AVX512F__)
@@ -427,14 +443,15 @@ static inline __attribute__((always_inline)) void tile_dense_n(const float *rest
     }
 }
 
-/* A row block's last, shorter tile (8 or 4 rows: blocks are multiples of 4 rows). Kept out of line so the
+/* A row block's last, shorter tile (MR 12: 8 or 4 rows, MR 6: 4 or 2; blocks are multiples of 4 rows). Kept out of line so the
  * 12-row tiles' code stays as it is: inlining every variant measured slower. */
-#if MR > 8
-#define TAIL_CASE(NV, EPI)                                                                        \
-    if (nv == NV && epi == EPI) {                                                                 \
-        if (mr == 8) tile_dense_n(a1, ld1, K1, a2, ld2, K2, b0, b1, ldb, NV, EPI, bias, out, ldo, 8); \
-        else tile_dense_n(a1, ld1, K1, a2, ld2, K2, b0, b1, ldb, NV, EPI, bias, out, ldo, 4);         \
-        return;                                                                                   \
+#if MR > 4
+#define TAIL_CASE(NV, EPI)                                                                            \
+    if (nv == NV && epi == EPI) {                                                                     \
+        if (mr == 8) tile_dense_n(a1, ld1, K1, a2, ld2, K2, b0, b1, ldb, NV, EPI, bias, out, ldo, 8);     \
+        else if (mr == 4) tile_dense_n(a1, ld1, K1, a2, ld2, K2, b0, b1, ldb, NV, EPI, bias, out, ldo, 4); \
+        else tile_dense_n(a1, ld1, K1, a2, ld2, K2, b0, b1, ldb, NV, EPI, bias, out, ldo, 2);             \
+        return;                                                                                       \
     }
 #else /* MR <= 4 divides every block (a multiple of 4 rows): no shorter tiles */
 #define TAIL_CASE(NV, EPI)
@@ -478,8 +495,8 @@ static void dense_layer(const float *a1, int64_t ld1, int64_t K1, const float *a
         return;
     }
     const int64_t nb = (N + VL - 1) / VL, K = K1 + K2;
-    for (int64_t jb = 0; jb < nb; jb += 2) {
-        const int nv = jb + 1 < nb ? 2 : 1;
+    for (int64_t jb = 0; jb < nb; jb += DENSE_NV) {
+        const int nv = DENSE_NV == 2 && jb + 1 < nb ? 2 : 1;
         const float *b0 = W + jb * K * VL, *b1 = b0 + K * VL, *bias = b + jb * VL;
         for (int64_t i = 0; i < R; i += MR) {
             const int mr = tile_rows(R - i, MR);
@@ -573,7 +590,9 @@ static int64_t head_pad(const rssm_weights *w) {
 #else
 #define LM_PATH "portable-16-byte"
 #endif
-const char *rssm_build(void) { return LM_PATH " MR=" LM_STR(MR) " MR_GRU=" LM_STR(MR_GRU); }
+const char *rssm_build(void) {
+    return LM_PATH " MR=" LM_STR(MR) " MR_GRU=" LM_STR(MR_GRU) " DENSE_NV=" LM_STR(DENSE_NV) " MR_PAIR=" LM_STR(MR_PAIR);
+}
 
 int64_t rssm_workspace(const rssm_weights *w, int64_t R, int64_t H) {
     return R * (2 * pad16(w->D) + 2 * pad16(w->U) + pad16(w->S) + 3 * VL + H * w->A + 2 * head_pad(w));
@@ -631,10 +650,15 @@ void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, con
             for (int64_t sb = 0; sb < Sp / VL; sb++) {
                 const float *b0 = w->w_p2 + sb * U * 2 * VL, *b = w->b_p2 + sb * 2 * VL;
                 const int64_t n = S - sb * VL < VL ? S - sb * VL : VL;
-                for (int64_t i = 0; i < R; i += MR) {
-                    const int mr = tile_rows(R - i, MR);
+                for (int64_t i = 0; i < R; i += MR_PAIR) {
+                    const int mr = tile_rows(R - i, MR_PAIR);
+#if MR_PAIR == MR
                     tile_dense(pb + i * Up, Up, U, NULL, 0, 0, b0, b0 + VL, 2 * VL, 2, EPI_STORE, NULL, acc[0],
                                2 * VL, mr);
+#else /* MR_PAIR (2) divides every block: one inlined shape */
+                    tile_dense_n(pb + i * Up, Up, U, NULL, 0, 0, b0, b0 + VL, 2 * VL, 2, EPI_STORE, NULL, acc[0],
+                                 2 * VL, MR_PAIR);
+#endif
                     for (int64_t r = 0; r < mr; r++) {
                         const float *e = noise && i + r < m ? noise + t * st_n + (r0 + i + r) * ld_n + sb * VL : NULL;
                         prior_sample(zb + (i + r) * Sp + sb * VL, acc[r], b, e, n, w->min_std);
