@@ -51,9 +51,9 @@ def test_the_value_head_learns_and_leaves_the_world_model_as_without_it() -> Non
     losses = []
     for step in range(100):
         b = batch(step % 3)
-        train_step(plain, pa, b, CONFIG, torch.Generator().manual_seed(step))
+        base, _ = train_step(plain, pa, b, CONFIG, torch.Generator().manual_seed(step))
         parts, finite = train_step(valued, va, b, CONFIG, torch.Generator().manual_seed(step))
-        assert finite
+        assert finite and parts["loss"] == base["loss"]  # the reported loss is the world model's, value apart
         losses.append(parts["value_loss"])
     a, b = plain.state_dict(), valued.state_dict()
     assert sorted(set(b) - set(a)) == ["value_head.0.bias", "value_head.0.weight", "value_head.2.bias",

@@ -104,7 +104,8 @@ def elbo(
     generator: torch.Generator | None = None,
     sample: bool = True,
 ) -> tuple[Tensor, dict[str, Tensor]]:
-    """Negative ELBO (to minimize) of sequences ``[B, L, ...]`` and its parts (each averaged over B, L).
+    """Negative ELBO (to minimize) of sequences ``[B, L, ...]`` and its parts (each averaged over B, L); with a
+    value head, the loss to minimize adds ``value_scale`` × ``value_loss``, while ``parts["loss"]`` stays the ELBO.
 
     Observation and reward terms are unit-variance Gaussian negative log likelihoods (0.5 · squared
     error, summed over observation dims, constants dropped); the KL is summed over the stochastic
@@ -117,11 +118,11 @@ def elbo(
     reward_nll = 0.5 * (model.reward(out.states) - reward).pow(2).mean()
     kl = kl_divergence(out.posterior, out.prior).mean()
     loss = obs_nll + config.reward_scale * reward_nll + config.kl_scale * kl_term(out.posterior, out.prior, config)
-    parts = {"obs_nll": obs_nll, "reward_nll": reward_nll, "kl": kl}
-    if model.value_head is not None:
+    parts = {"loss": loss, "obs_nll": obs_nll, "reward_nll": reward_nll, "kl": kl}  # "loss": the world model's
+    if model.value_head is not None:  # minimized with the rest, reported apart (its scale is the return's)
         parts["value_loss"] = value_loss(model, out.states.detach(), reward, config)
         loss = loss + config.value_scale * parts["value_loss"]
-    return loss, {"loss": loss, **parts}
+    return loss, parts
 
 
 def lambda_returns(reward: Tensor, value: Tensor, discount: float, lam: float) -> Tensor:
