@@ -19,6 +19,7 @@ This module never imports Ray: ``--workers 1`` runs the grid here, one run after
 from __future__ import annotations
 
 import contextlib
+import csv
 import dataclasses
 import importlib
 import json
@@ -155,18 +156,18 @@ def progress(run: Run) -> str | None:
     evaluation so far), from its ``curve.csv``; None for other jobs or before the first row."""
     if run.job != "train-agent":
         return None
+    from world_model.jobs.summarize import curve_points  # light; train_agent's read_curve would import torch
+
     try:
-        lines = (Path(run.folder) / "curve.csv").read_text().splitlines()
-    except OSError:
+        with open(Path(run.folder) / "curve.csv", newline="") as f:
+            rows = list(csv.DictReader(f))
+    except (OSError, ValueError):
         return None
-    rows = [line.split(",") for line in lines[1:] if line]
     if not rows:
         return None
-    header = lines[0].split(",")
-    steps, evals = header.index("env_steps"), header.index("eval_return")
-    last_eval = next((r[evals] for r in reversed(rows) if len(r) > evals and r[evals]), None)
-    shown = "-" if last_eval is None else f"{float(last_eval):.0f}"
-    return f"{run.task}/s{run.seed} {int(rows[-1][steps]) // 1000}k eval {shown}"
+    evals = curve_points(rows)
+    shown = f"{evals[-1][1]:.0f}" if evals else "-"
+    return f"{run.task}/s{run.seed} {int(rows[-1]['env_steps']) // 1000}k eval {shown}"
 
 
 def set_aside(run: Run) -> Path:

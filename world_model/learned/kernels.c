@@ -443,8 +443,8 @@ static inline __attribute__((always_inline)) void tile_dense_n(const float *rest
     }
 }
 
-/* A row block's last, shorter tile (MR 12: 8 or 4 rows, MR 6: 4 or 2; blocks are multiples of 4 rows). Kept out of line so the
- * 12-row tiles' code stays as it is: inlining every variant measured slower. */
+/* A row block's last, shorter tile (MR 12: 8 or 4 rows, MR 6: 4 or 2; blocks are multiples of 4 rows). Kept
+ * out of line so the full tiles' code stays as it is: inlining every variant measured slower. */
 #if MR > 4
 #define TAIL_CASE(NV, EPI)                                                                            \
     if (nv == NV && epi == EPI) {                                                                     \

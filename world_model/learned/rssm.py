@@ -226,7 +226,6 @@ class RSSM(nn.Module):
         """Predicted reward ``[*B]`` of the action that led into each state."""
         return self.reward_head(states.features()).squeeze(-1)
 
-    # ------------------------------------------------------------------ transition
     def value(self, states: LatentState) -> Tensor:
         """Predicted return ``[*B]`` after each state (``RSSMConfig.value``; ValueError without the head)."""
         if self.value_head is None:
@@ -238,6 +237,7 @@ class RSSM(nn.Module):
         skip = set() if self.value_head is None else {id(p) for p in self.value_head.parameters()}
         return [p for p in self.parameters() if id(p) not in skip]
 
+    # ------------------------------------------------------------------ transition
     def initial_state(self, batch: int, device: torch.device | str | None = None) -> LatentState:
         """The all-zero state ``[batch]`` that precedes row 0 of an episode."""
         device = self.device if device is None else device
