@@ -117,6 +117,18 @@ def test_bad_grids_are_refused_before_anything_starts(tmp_path: Path, argv: list
     assert not out.exists(), "nothing started"
 
 
+def test_workers_without_ray_installed_is_one_usage_line_and_nothing_is_created(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from world_model.jobs import sweep as job
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # what a machine without the dist extra sees
+    out = tmp_path / "sweep"
+    with pytest.raises(UsageError, match=r"--workers 2 needs Ray.*pip install -e '\.\[dist\]'.*--workers 1"):
+        job.main(["--job", "run-mpc", "--task", "cartpole-swingup", "--workers", "2", "--out", str(out),
+                  "--", *MPC])
+    assert not out.exists(), "nothing started"
+
+
 def test_killed_driver_rerun_skips_finished_runs_and_resumes_the_partial_one(tmp_path: Path) -> None:
     out = tmp_path / "sweep"
     cmd = [sys.executable, str(ROOT / "scripts" / "sweep.py"), "--job", "train-agent", "--task", "cartpole-swingup",

@@ -33,7 +33,12 @@ def _reachable(address: str, timeout: float) -> None:
 def start(workers: int | None = None, address: str | None = None, timeout: float = CONNECT_TIMEOUT) -> Any:
     """Join the cluster at ``address`` (bounded by ``timeout``), or start a local instance of ``workers`` CPUs
     (no dashboard). Returns the ``ray`` module."""
-    import ray
+    try:
+        import ray
+    except ImportError:  # the dist extra is optional: say which flag needs it and how to get it
+        flag = f"--address {address}" if address else f"--workers {workers}"
+        raise UsageError(f"{flag} needs Ray, which is not installed here: pip install -e '.[dist]' "
+                         f"(or --workers 1, which runs without it)") from None
 
     if ray.is_initialized():
         return ray
