@@ -294,6 +294,25 @@ def test_c_kernels_equal_the_eager_fast_path_at_planet_size() -> None:
 
 
 @needs_kernels
+@pytest.mark.parametrize("rows", [61, 24])
+def test_gru_k_chunks_keep_each_sum_in_k_order_bit_for_bit(monkeypatch: pytest.MonkeyPatch, tmp_path,
+                                                           rows: int) -> None:  # noqa: ANN001
+    """GRU phases taken in K chunks (-DGRU_KC=23: eight of 23 and one of 16 at 200 units) give this build's
+    rewards and states bit for bit: the chunks carry the sums, whose order stays k's."""
+    model = pb.planet_model(action_dim=6)
+    start, f = pb.random_belief(model, rows), fast.fused_weights(model)
+    actions, noise = c_inputs(model, rows, 3, True)
+    before = fast.imagine_rewards(f, start, actions, noise, keep_states=True, kernels=True)
+    monkeypatch.setenv("LATENT_MPC_CFLAGS", "-DGRU_KC=23")
+    monkeypatch.setenv("LATENT_MPC_CACHE", str(tmp_path))
+    monkeypatch.setattr(ckernels, "_state", {})
+    assert ckernels.load() is not None and ckernels.build_info()["gru_kc"] == 23, ckernels.why_not()
+    r, s = fast.imagine_rewards(f, start, actions, noise, keep_states=True, kernels=True)
+    assert torch.equal(r, before[0]) and torch.equal(s.deter, before[1].deter) and torch.equal(s.stoch,
+                                                                                                before[1].stoch)
+
+
+@needs_kernels
 def test_c_kernels_keep_nan_and_match_torch_activations() -> None:
     """Over a wide input range, and a NaN weight in the GRU gives NaN rewards (not finite garbage)."""
     model = small_model()
@@ -390,16 +409,18 @@ def test_the_loaded_build_follows_this_cpus_flags() -> None:
         assert info["path"] != "avx512"
     else:
         assert info["path"] == expect, info
-    tiles = {"avx512": (12, 6, 2, 12), "avx2": (6, 2, 1, 2), "avx": (6, 2, 1, 2)}.get(info["path"], (2, 2, 2, 2))
-    assert (info["mr"], info["mr_gru"], info["dense_nv"], info["mr_pair"]) == tiles, info
+    tiles = {"avx512": (12, 6, 2, 12, 16, 2**20), "avx2": (6, 4, 1, 2, 8, 128), "avx": (6, 4, 1, 2, 8, 128)}.get(
+        info["path"], (2, 2, 2, 2, 16, 2**20))
+    got = (info["mr"], info["mr_gru"], info["dense_nv"], info["mr_pair"], info["gru_units"], info["gru_kc"])
+    assert got == tiles, info
 
 
 @pytest.mark.skipif(platform.machine() != "x86_64" or ckernels.compiler() is None, reason="x86 -march targets")
 @pytest.mark.parametrize("march, path", [
-    ("sapphirerapids", "avx512 MR=12 MR_GRU=6 DENSE_NV=2 MR_PAIR=12"),
-    ("icelake-server", "avx512 MR=12 MR_GRU=6 DENSE_NV=2 MR_PAIR=12"),
-    ("znver3", "avx2 MR=6 MR_GRU=2 DENSE_NV=1 MR_PAIR=2"),
-    ("x86-64", "portable-16-byte MR=2 MR_GRU=2 DENSE_NV=2 MR_PAIR=2"),
+    ("sapphirerapids", "avx512 MR=12 MR_GRU=6 DENSE_NV=2 MR_PAIR=12 GRU_UNITS=16 GRU_KC=1048576"),
+    ("icelake-server", "avx512 MR=12 MR_GRU=6 DENSE_NV=2 MR_PAIR=12 GRU_UNITS=16 GRU_KC=1048576"),
+    ("znver3", "avx2 MR=6 MR_GRU=4 DENSE_NV=1 MR_PAIR=2 GRU_UNITS=8 GRU_KC=128"),
+    ("x86-64", "portable-16-byte MR=2 MR_GRU=2 DENSE_NV=2 MR_PAIR=2 GRU_UNITS=16 GRU_KC=1048576"),
 ])
 def test_the_build_for_each_cpu_kind_picks_its_path(march: str, path: str, tmp_path) -> None:  # noqa: ANN001
     """Compiled (not run) for other CPUs: the path follows the target's flags, so no CPU gets a path it lacks."""

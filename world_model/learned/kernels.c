@@ -123,9 +123,8 @@ static inline v16 vfmav(v16 c, v16 a, v16 b) { return c + a * b; }
 #else
 /* Without AVX-512 a 64-byte GCC vector is lowered through the stack (a GRU-shaped tile ran at 3 GFLOP/s on an
  * AVX2 Zen 3 core against torch's 87), so 16 lanes are a few native vectors side by side: the same
- * arithmetic per lane, in the same order. Native registers are fewer and narrower, so the tiles are smaller:
- * 2 rows keep the GRU tile's 6 x 2 accumulators and its 3 weight vectors in AVX2's 16 registers (2 dense
- * rows measured 8 % faster there than 4; -DMR=, -DMR_GRU= override them). */
+ * arithmetic per lane, in the same order. Native registers are fewer and narrower, so the tiles are smaller
+ * (-DMR=, -DMR_GRU= override them). */
 #if defined(__AVX__)
 #define VPARTS 2
 /* Dense layers one 16-column block at a time, 6 rows (BLIS's Haswell shape): 6 x 2 ymm accumulators, 2 weight
@@ -137,6 +136,19 @@ static inline v16 vfmav(v16 c, v16 a, v16 b) { return c + a * b; }
 #endif
 #define DENSE_NV 1
 #define MR_PAIR 2
+/* GRU tiles of 4 rows x 8 units (one ymm each of r, u, n): 12 accumulators, the 3 weight vectors and a
+ * broadcast fill the 16 registers, so each weight load serves 4 rows. The 16-unit tiles of 2 rows had no
+ * register left for the weights and loaded each twice, as an FMA operand, 14 loads per 12 FMAs. */
+#ifndef MR_GRU
+#define MR_GRU 4
+#endif
+#define GRU_UNITS 8
+/* A GRU phase's weight panel (K x 48 floats: 38 KB at PlaNet's 200 units) overflows Zen 3's 32-KB L1, so
+ * each 2-row tile streamed it from L2; K is taken in chunks of at most GRU_KC (two of 100 there) whose panel
+ * stays in L1 across the row block, the accumulators carried through the tile's scratch between chunks. */
+#ifndef GRU_KC
+#define GRU_KC 128
+#endif
 #else
 #define VPARTS 4 /* SSE / NEON: 16-byte vectors */
 #endif
@@ -176,6 +188,12 @@ static inline void store16(float *p, v16 v) {
 }
 #endif
 
+#ifndef GRU_UNITS
+#define GRU_UNITS 16 /* units per GRU micro-tile: a whole 16-unit block */
+#endif
+#ifndef GRU_KC
+#define GRU_KC 1048576 /* one chunk: a whole phase's panel fits the L1 of the AVX-512 CPUs it was tuned on */
+#endif
 #ifndef DENSE_NV
 #define DENSE_NV 2 /* column blocks per dense micro-tile (1 or 2) */
 #endif
@@ -298,7 +316,7 @@ static inline v16 act16(v16 x, int act) { return act ? (v16)elu16((__m512)x) : x
  * independent sigmoid chains sit next to each other in program order, which the out-of-order core
  * overlaps better (~1-2 % of an evaluation). */
 static inline __attribute__((always_inline)) void gru_tile_out(int mr, const v16 *gr, const v16 *gu, const v16 *gh,
-                                                               const float (*gx)[3 * VL], const float *restrict b,
+                                                               const float (*gx)[4 * VL], const float *restrict b,
                                                                const float *restrict hp, float *restrict ho,
                                                                int64_t ld) {
     __m512 r[MR_GRU], u[MR_GRU], n[MR_GRU];
@@ -337,7 +355,7 @@ static inline v16 act16(v16 x, int act) {
     return load16(t);
 }
 
-static inline void gru_tile_out(int mr, const v16 *gr, const v16 *gu, const v16 *gh, const float (*gx)[3 * VL],
+static inline void gru_tile_out(int mr, const v16 *gr, const v16 *gu, const v16 *gh, const float (*gx)[4 * VL],
                                 const float *restrict b, const float *restrict hp, float *restrict ho, int64_t ld) {
     for (int i = 0; i < mr; i++) {
         float tr[VL], tu[VL], th[VL];
@@ -510,21 +528,25 @@ static void dense_layer(const float *a1, int64_t ld1, int64_t K1, const float *a
     }
 }
 
-/* One phase of the GRU's pre-activations for a 16-unit block and mr (<= MR_GRU) rows, W's three columns of
- * each k being (r, u, n): the x phase (final 0) sets acc[r] (3 vectors: r, u, n's x part) to
- * a[r, :K] @ W; the h phase (final 1) adds a[r, :K] @ W to r and u, takes it as n's h part and writes the
- * GRU's output rows ho[r * ld] from the previous state hp[r * ld] and the biases b. Two phases rather than
- * one, so a phase's 38 KB of weights stays in L1 across the row block's micro-tiles. */
+/* A chunk [k0, k0 + K) of one phase of the GRU's pre-activations for a 16-unit block and mr (<= MR_GRU)
+ * rows, W's three columns of each k being (r, u, n); acc[r] holds r, u, n's x part, n's h part. The x phase
+ * (h 0) sums a[r, :] @ W into r, u and n's x part; the h phase (h 1) adds it to r and u and sums it into n's
+ * h part. The first chunk of a phase (first 1) starts its sums (from zero, or from the x phase's r and u);
+ * a later one continues the sums in acc, so each is still summed in k order. Every chunk but the h
+ * phase's last stores its sums to acc; that one (final 1) writes the GRU's output rows ho[r * ld] from the
+ * previous state hp[r * ld] and the biases b. Two phases rather than one, so that a phase's weights (wb,
+ * from the chunk's first k) stay in L1 across the row block's micro-tiles. */
 static inline __attribute__((always_inline)) void tile_gru_n(const float *restrict a, int64_t lda, int64_t K,
-                                                             const float *restrict wb, int final,
-                                                             float acc[][3 * VL], const float *restrict b,
+                                                             const float *restrict wb, int h, int first, int final,
+                                                             float acc[][4 * VL], const float *restrict b,
                                                              const float *restrict hp, float *restrict ho,
                                                              int64_t ld, int mr) {
     v16 cr[MR_GRU], cu[MR_GRU], cn[MR_GRU];
+    const int n_slot = h ? 3 : 2;
     for (int r = 0; r < mr; r++) {
-        cr[r] = final ? load16(acc[r]) : vzero();
-        cu[r] = final ? load16(acc[r] + VL) : vzero();
-        cn[r] = vzero();
+        cr[r] = h || !first ? load16(acc[r]) : vzero();
+        cu[r] = h || !first ? load16(acc[r] + VL) : vzero();
+        cn[r] = first ? vzero() : load16(acc[r] + n_slot * VL);
     }
     for (int64_t k = 0; k < K; k++) {
         v16 b0 = load16(wb + k * 48), b1 = load16(wb + k * 48 + 16), b2 = load16(wb + k * 48 + 32);
@@ -543,31 +565,108 @@ static inline __attribute__((always_inline)) void tile_gru_n(const float *restri
     for (int r = 0; r < mr; r++) {
         store16(acc[r], cr[r]);
         store16(acc[r] + VL, cu[r]);
-        store16(acc[r] + 2 * VL, cn[r]);
+        store16(acc[r] + n_slot * VL, cn[r]);
     }
 }
 
 /* A row block's last, shorter GRU tile (4 or 2 rows), out of line like tile_dense_tail. */
+#define GRU_TAIL(H, FIRST, FINAL)                                                        \
+    if (h == H && first == FIRST && final == FINAL) {                                    \
+        if (mr == 4) tile_gru_n(a, lda, K, wb, H, FIRST, FINAL, acc, b, hp, ho, ld, 4);   \
+        else tile_gru_n(a, lda, K, wb, H, FIRST, FINAL, acc, b, hp, ho, ld, 2);           \
+        return;                                                                          \
+    }
 static __attribute__((noinline)) void tile_gru_tail(const float *restrict a, int64_t lda, int64_t K,
-                                                    const float *restrict wb, int final, float acc[][3 * VL],
-                                                    const float *restrict b, const float *restrict hp,
-                                                    float *restrict ho, int64_t ld, int mr) {
+                                                    const float *restrict wb, int h, int first, int final,
+                                                    float acc[][4 * VL], const float *restrict b,
+                                                    const float *restrict hp, float *restrict ho, int64_t ld,
+                                                    int mr) {
 #if MR_GRU > 4
-    if (final && mr == 4) tile_gru_n(a, lda, K, wb, 1, acc, b, hp, ho, ld, 4);
-    else if (final) tile_gru_n(a, lda, K, wb, 1, acc, b, hp, ho, ld, 2);
-    else if (mr == 4) tile_gru_n(a, lda, K, wb, 0, acc, b, hp, ho, ld, 4);
-    else tile_gru_n(a, lda, K, wb, 0, acc, b, hp, ho, ld, 2);
+    GRU_TAIL(0, 1, 0) GRU_TAIL(0, 0, 0) GRU_TAIL(1, 1, 0) GRU_TAIL(1, 0, 0) GRU_TAIL(1, 1, 1) GRU_TAIL(1, 0, 1)
 #else /* MR_GRU <= 2 divides every block: never called */
-    (void)a, (void)lda, (void)K, (void)wb, (void)final, (void)acc, (void)b, (void)hp, (void)ho, (void)ld, (void)mr;
+    (void)a, (void)lda, (void)K, (void)wb, (void)h, (void)first, (void)final, (void)acc, (void)b, (void)hp, (void)ho,
+        (void)ld, (void)mr;
 #endif
 }
+#undef GRU_TAIL
 
 static inline __attribute__((always_inline)) void tile_gru(const float *restrict a, int64_t lda, int64_t K,
-                                                           const float *restrict wb, int final, float acc[][3 * VL],
-                                                           const float *restrict b, const float *restrict hp,
-                                                           float *restrict ho, int64_t ld, int mr) {
-    if (mr == MR_GRU) tile_gru_n(a, lda, K, wb, final, acc, b, hp, ho, ld, MR_GRU);
-    else tile_gru_tail(a, lda, K, wb, final, acc, b, hp, ho, ld, mr);
+                                                           const float *restrict wb, int h, int first, int final,
+                                                           float acc[][4 * VL], const float *restrict b,
+                                                           const float *restrict hp, float *restrict ho, int64_t ld,
+                                                           int mr) {
+    if (mr == MR_GRU) tile_gru_n(a, lda, K, wb, h, first, final, acc, b, hp, ho, ld, MR_GRU);
+    else tile_gru_tail(a, lda, K, wb, h, first, final, acc, b, hp, ho, ld, mr);
+}
+
+#if GRU_UNITS == 8
+/* tile_gru_n's sums for 8 of the block's 16 units (lanes o .. o + 7 of each gate) and MR_GRU rows, always
+ * stored to acc: the output is written from acc once both halves are summed (gru_phase). */
+static inline __attribute__((always_inline)) void tile_gru_half(const float *restrict a, int64_t lda, int64_t K,
+                                                                const float *restrict wb, int h, int first,
+                                                                float acc[][4 * VL], int o) {
+    vpart cr[MR_GRU], cu[MR_GRU], cn[MR_GRU];
+    const int n_slot = h ? 3 : 2;
+    for (int r = 0; r < MR_GRU; r++) {
+        cr[r] = cu[r] = cn[r] = (vpart){0};
+        if (h || !first) memcpy(&cr[r], acc[r] + o, sizeof cr[r]), memcpy(&cu[r], acc[r] + VL + o, sizeof cu[r]);
+        if (!first) memcpy(&cn[r], acc[r] + n_slot * VL + o, sizeof cn[r]);
+    }
+    for (int64_t k = 0; k < K; k++) {
+        vpart w0, w1, w2;
+        memcpy(&w0, wb + k * 48 + o, sizeof w0);
+        memcpy(&w1, wb + k * 48 + VL + o, sizeof w1);
+        memcpy(&w2, wb + k * 48 + 2 * VL + o, sizeof w2);
+        /* in registers: GCC would fold each load into every row's FMA instead, 3 loads per row */
+        __asm__("" : "+x"(w0), "+x"(w1), "+x"(w2));
+#pragma GCC unroll 4
+        for (int r = 0; r < MR_GRU; r++) {
+            float s = a[r * lda + k];
+            cr[r] += s * w0;
+            cu[r] += s * w1;
+            cn[r] += s * w2;
+        }
+    }
+    for (int r = 0; r < MR_GRU; r++) {
+        memcpy(acc[r] + o, &cr[r], sizeof cr[r]);
+        memcpy(acc[r] + VL + o, &cu[r], sizeof cu[r]);
+        memcpy(acc[r] + n_slot * VL + o, &cn[r], sizeof cn[r]);
+    }
+}
+#endif
+
+/* One GRU phase (h 0: x @ W_ih on a = xb; h 1: h @ W_hh on a = hp, then the output) for a 16-unit block over
+ * the R rows, K taken in chunks of at most GRU_KC (equal ones), each chunk over all rows before the next. */
+static inline __attribute__((always_inline)) void gru_phase(const float *restrict a, int64_t lda, int64_t K,
+                                                            const float *restrict wb, int h, float acc[][4 * VL],
+                                                            const float *restrict b, const float *restrict hp,
+                                                            float *restrict ho, int64_t ld, int64_t R) {
+    const int64_t chunks = (K + GRU_KC - 1) / GRU_KC, kc = (K + chunks - 1) / chunks;
+    for (int64_t k0 = 0; k0 < K; k0 += kc) {
+        const int64_t kn = K - k0 < kc ? K - k0 : kc;
+        const int first = k0 == 0, final = h && k0 + kn == K;
+#if GRU_UNITS == 8 /* R is a multiple of MR_GRU (4) */
+        (void)final;
+        for (int o = 0; o < VL; o += GRU_UNITS)
+            for (int64_t i = 0; i < R; i += MR_GRU)
+                tile_gru_half(a + i * lda + k0, lda, kn, wb + k0 * 48, h, first, acc + i, o);
+    }
+    if (h) {
+        for (int64_t i = 0; i < R; i++) {
+            v16 gr = load16(acc[i]), gu = load16(acc[i] + VL), gh = load16(acc[i] + 3 * VL);
+            gru_tile_out(1, &gr, &gu, &gh, acc + i, b, hp + i * ld, ho + i * ld, ld);
+        }
+    }
+#else
+        for (int64_t i = 0; i < R; i += MR_GRU) {
+            const int mr = tile_rows(R - i, MR_GRU);
+            const float *ai = a + i * lda + k0, *wk = wb + k0 * 48;
+            if (final) tile_gru(ai, lda, kn, wk, 1, first, 1, acc + i, b, hp + i * ld, ho + i * ld, ld, mr);
+            else if (first) tile_gru(ai, lda, kn, wk, h, 1, 0, acc + i, b, NULL, NULL, 0, mr);
+            else tile_gru(ai, lda, kn, wk, h, 0, 0, acc + i, b, NULL, NULL, 0, mr);
+        }
+    }
+#endif
 }
 
 static int64_t head_pad(const rssm_weights *w) {
@@ -591,11 +690,11 @@ static int64_t head_pad(const rssm_weights *w) {
 #define LM_PATH "portable-16-byte"
 #endif
 const char *rssm_build(void) {
-    return LM_PATH " MR=" LM_STR(MR) " MR_GRU=" LM_STR(MR_GRU) " DENSE_NV=" LM_STR(DENSE_NV) " MR_PAIR=" LM_STR(MR_PAIR);
+    return LM_PATH " MR=" LM_STR(MR) " MR_GRU=" LM_STR(MR_GRU) " DENSE_NV=" LM_STR(DENSE_NV) " MR_PAIR=" LM_STR(MR_PAIR) " GRU_UNITS=" LM_STR(GRU_UNITS) " GRU_KC=" LM_STR(GRU_KC);
 }
 
 int64_t rssm_workspace(const rssm_weights *w, int64_t R, int64_t H) {
-    return R * (2 * pad16(w->D) + 2 * pad16(w->U) + pad16(w->S) + 3 * VL + H * w->A + 2 * head_pad(w));
+    return R * (2 * pad16(w->D) + 2 * pad16(w->U) + pad16(w->S) + 4 * VL + H * w->A + 2 * head_pad(w));
 }
 
 /* Imagine H prior steps from (h0, z0) under ``actions`` [rows][H][A] (contiguous), R rows (a multiple of
@@ -612,8 +711,8 @@ void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, con
     const int64_t Dp = pad16(D), Up = pad16(U), Sp = pad16(S), Wp = head_pad(w);
     float *hb[2] = {work, work + R * Dp};
     float *xb = work + 2 * R * Dp, *pb = xb + R * Up, *zb = pb + R * Up;
-    float(*gacc)[3 * VL] = (float(*)[3 * VL])(zb + R * Sp);
-    float *ab = zb + R * Sp + R * 3 * VL, *yb[2] = {ab + R * H * A, ab + R * H * A + R * Wp};
+    float(*gacc)[4 * VL] = (float(*)[4 * VL])(zb + R * Sp);
+    float *ab = zb + R * Sp + R * 4 * VL, *yb[2] = {ab + R * H * A, ab + R * H * A + R * Wp};
     float acc[MR][2 * VL] __attribute__((aligned(64)));
     /* zeros: the micro-kernels also read the buffers' padding lanes (against zero weights), which must be finite */
     memset(work, 0, sizeof(float) * rssm_workspace(w, R, H));
@@ -637,11 +736,8 @@ void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, con
             /* h = GRU(x, h_prev) */
             for (int64_t jb = 0; jb < Dp / VL; jb++) {
                 const float *wx = w->w_gx + jb * U * 48, *wh = w->w_gh + jb * D * 48, *b = w->b_g + jb * 64;
-                for (int64_t i = 0; i < R; i += MR_GRU)
-                    tile_gru(xb + i * Up, Up, U, wx, 0, gacc + i, b, NULL, NULL, 0, tile_rows(R - i, MR_GRU));
-                for (int64_t i = 0; i < R; i += MR_GRU)
-                    tile_gru(hp + i * Dp, Dp, D, wh, 1, gacc + i, b, hp + i * Dp + jb * VL, hn + i * Dp + jb * VL, Dp,
-                             tile_rows(R - i, MR_GRU));
+                gru_phase(xb, Up, U, wx, 0, gacc, b, NULL, NULL, 0, R);
+                gru_phase(hp, Dp, D, wh, 1, gacc, b, hp + jb * VL, hn + jb * VL, Dp, R);
             }
             PROFILE_STAGE(1)
             dense_layer(hn, Dp, D, NULL, 0, 0, w->w_p1, w->b_p1, U, R, 1, pb, Up);
