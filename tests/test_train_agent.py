@@ -117,3 +117,31 @@ def test_the_online_loop_runs_in_process_and_continues_a_shorter_run_exactly(who
     assert a.indices() == b.indices()
     for i in a.indices():
         assert all((a.load(i)[k] == b.load(i)[k]).all() for k in a.load(i))
+
+
+def test_the_six_task_summary_ships_seed_0s_weights_and_names_the_grid_flags(whole: Path, tmp_path: Path) -> None:
+    """benchmarks/six-tasks/summarize_six.py over a grid folder holding one finished run (made outside a sweep,
+    so without attempt.json): its curve is collected, its weights shipped (plannable by run-mpc), the flags
+    named, and the runs that are not there listed as remaining."""
+    import json
+
+    runs, out = tmp_path / "runs", tmp_path / "six"
+    shutil.copytree(whole, runs / "train" / "cartpole-swingup" / "cem" / "s0")
+    flags = ["--env-steps", "800", "--preset", "tiny", "--rerun", "off"]
+    (runs / "train" / "sweep.json").write_text(json.dumps({"job": "train-agent", "flags": flags}))
+    tool = ROOT / "benchmarks" / "six-tasks" / "summarize_six.py"
+    r = subprocess.run([sys.executable, str(tool), "--runs", str(runs), "--out", str(out)], capture_output=True,
+                       text=True, timeout=300, cwd=ROOT)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    shipped = out / "models" / "cartpole-swingup" / "latest.pt"
+    assert 0 < shipped.stat().st_size < (whole / "latest.pt").stat().st_size, "weights only, no optimizer state"
+    assert (out / "runs" / "cartpole-swingup" / "s0" / "curve.csv").read_bytes() == (whole / "curve.csv").read_bytes()
+    readme = (out / "README.md").read_text()
+    assert "train_agent.py --env-steps 800 --preset tiny --rerun off" in readme, readme
+    assert "| walker-walk | 2 | remaining (0) |" in readme, readme
+    summary = json.loads((out / "summary.json").read_text())
+    row = next(x for x in summary["rows"] if x["task"] == "cartpole-swingup")
+    assert row["seeds_trained"] == 1 and row["eval_100k"] == float(curve(whole)[-1]["eval_return"]), row
+    plan = run_script("run_mpc", "--model", shipped.parent, "--preset", "tiny", "--episodes", 1, "--episode-steps", 16,
+                      "--rerun", "off", "--out", tmp_path / "eval")  # fmt: skip
+    assert plan.returncode == 0, plan.stderr[-2000:]

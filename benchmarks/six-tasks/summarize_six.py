@@ -20,7 +20,6 @@ import argparse
 import csv
 import json
 import math
-import shutil
 from pathlib import Path
 
 TASKS = ("cartpole-swingup", "reacher-easy", "cheetah-run", "finger-spin", "ball_in_cup-catch", "walker-walk")
@@ -56,7 +55,11 @@ def main() -> int:
     p.add_argument("--runs", type=Path, required=True, help="the folder run.sh filled")
     p.add_argument("--out", type=Path, required=True, help="where the summary goes (benchmarks/six-tasks)")
     args = p.parse_args()
+    from data import atomic
     from world_model.learned.checkpoint import export_weights
+
+    sweep_file = args.runs / "train" / "sweep.json"
+    flags = json.loads(sweep_file.read_text()).get("flags", []) if sweep_file.exists() else []
 
     rows, status = [], []
     curves: dict[str, list[list[tuple[int, float]]]] = {}
@@ -78,19 +81,20 @@ def main() -> int:
                 continue
             target = args.out / "runs" / task / f"s{seed}"
             target.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(train / "curve.csv", target / "curve.csv")
-            shutil.copy2(train / "attempt.json", target / "attempt.json")
+            for name in ("curve.csv", "attempt.json"):  # attempt.json: the sweep's record (wall time, load)
+                if (train / name).exists():
+                    atomic.write_bytes(target / name, (train / name).read_bytes())
             pts = [(int(r["env_steps"]), float(r["eval_return"])) for r in curve if r.get("eval_return")]
             points.append(pts)
             evals_100k.append(pts[-1][1])
             if seed == 0:
                 export_weights(train, args.out / "models" / task)
             if done_eval:
-                shutil.copy2(ev / "results.json", target / "results.json")
+                atomic.write_bytes(target / "results.json", (ev / "results.json").read_bytes())
                 finals.append(float(json.loads((ev / "results.json").read_text())["mean"]))
                 if seed == 0 and (ev / "video.gif").exists():
                     (args.out / "videos").mkdir(parents=True, exist_ok=True)
-                    shutil.copy2(ev / "video.gif", args.out / "videos" / f"{task}.gif")
+                    atomic.write_bytes(args.out / "videos" / f"{task}.gif", (ev / "video.gif").read_bytes())
         curves[task] = points
         e_m, e_se = mean_se(evals_100k)
         f_m, f_se = mean_se(finals)
@@ -101,9 +105,10 @@ def main() -> int:
                      bool(e_m >= DREAMERV3[task] and f_m >= DREAMERV3[task])})  # fmt: skip
     complete = [r for r in rows if r["seeds_evaluated"] == len(SEEDS)]
     six_mean = sum(r["final"] for r in complete) / len(complete) if len(complete) == len(TASKS) else None
-    summary = {"rows": rows, "six_task_mean_final": six_mean, "mean_target": MEAN_TARGET, "runs": status}
+    summary = {"rows": rows, "six_task_mean_final": six_mean, "mean_target": MEAN_TARGET, "train_flags": flags,
+               "runs": status}
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    atomic.write_text(args.out / "summary.json", json.dumps(summary, indent=2) + "\n")
 
     lines = ["| task | DreamerV3 (100k) | loop's eval at 100k | final model, 10 episodes | seeds | meets |",
              "|---|---|---|---|---|---|"]
@@ -113,7 +118,7 @@ def main() -> int:
                      f"{fmt(r['final'], r['final_se'])} | {r['seeds_evaluated']}/{len(SEEDS)} | {meets} |")
     mean_text = "—" if six_mean is None else f"{six_mean:.1f}"
     lines.append(f"| six-task mean | 579 | | {mean_text} | | target {MEAN_TARGET:.0f} |")
-    (args.out / "summary.md").write_text("\n".join(lines) + "\n")
+    atomic.write_text(args.out / "summary.md", "\n".join(lines) + "\n")
 
     state = ["| task | seed | trained (env steps) | evaluated | wall (s) | load avg at start / end |",
              "|---|---|---|---|---|---|"]
@@ -124,8 +129,11 @@ def main() -> int:
                      f"{e.get('wall_s') or '—'} | {load} |")
     readme = ["# Issue 18: the six PlaNet tasks with the learned model", "",
               "Made by `bash benchmarks/six-tasks/run.sh RUNS` (its last step, `summarize_six.py`, writes this "
-              "folder). Targets: DreamerV3-proprio's 100k-step scores.", "", *lines, "", "## Runs", "", *state, ""]
-    (args.out / "README.md").write_text("\n".join(readme))
+              "folder). Targets: DreamerV3-proprio's 100k-step scores.", "",
+              f"Every run: `train_agent.py {' '.join(flags)}` (the grid's flags, `RUNS/train/sweep.json`), then "
+              "`run_mpc.py --preset cpu --episodes 10` on its final model.", "", *lines, "", "## Runs", "", *state,
+              ""]  # fmt: skip
+    atomic.write_text(args.out / "README.md", "\n".join(readme))
     plot(args.out / "curves.png", curves)
     print("\n".join(lines))
     return 0
