@@ -127,12 +127,15 @@ def main() -> int:
         state.append(f"| {e['task']} | {e['seed']} | {'done' if e['trained'] else 'remaining'} "
                      f"({e.get('env_steps', 0)}) | {'done' if e['evaluated'] else 'remaining'} | "
                      f"{e.get('wall_s') or '—'} | {load} |")
+    shown = [t for t in TASKS if (args.out / "videos" / f"{t}.gif").exists()]
+    videos = ["Videos (seed 0's model, the first of its 10 evaluation episodes): "
+              + " · ".join(f"[{t}](videos/{t}.gif)" for t in shown), ""] if shown else []  # fmt: skip
     readme = ["# Issue 18: the six PlaNet tasks with the learned model", "",
               "Made by `bash benchmarks/six-tasks/run.sh RUNS` (its last step, `summarize_six.py`, writes this "
               "folder). Targets: DreamerV3-proprio's 100k-step scores.", "",
               f"Every run: `train_agent.py {' '.join(flags)}` (the grid's flags, `RUNS/train/sweep.json`), then "
-              "`run_mpc.py --preset cpu --episodes 10` on its final model.", "", *lines, "", "## Runs", "", *state,
-              ""]  # fmt: skip
+              "`run_mpc.py --preset cpu --episodes 10` on its final model.", "", *lines, "", *videos, "## Runs", "",
+              *state, ""]  # fmt: skip
     atomic.write_text(args.out / "README.md", "\n".join(readme))
     plot(args.out / "curves.png", curves)
     print("\n".join(lines))
