@@ -57,8 +57,9 @@ def main() -> int:
     args = p.parse_args()
     from data import atomic
     from world_model.learned.checkpoint import export_weights
+    from world_model.sweep import SWEEP_FILE
 
-    sweep_file = args.runs / "train" / "sweep.json"
+    sweep_file = args.runs / "train" / SWEEP_FILE
     flags = json.loads(sweep_file.read_text()).get("flags", []) if sweep_file.exists() else []
 
     rows, status = [], []

@@ -644,9 +644,8 @@ static inline __attribute__((always_inline)) void gru_phase(const float *restric
     const int64_t chunks = (K + GRU_KC - 1) / GRU_KC, kc = (K + chunks - 1) / chunks;
     for (int64_t k0 = 0; k0 < K; k0 += kc) {
         const int64_t kn = K - k0 < kc ? K - k0 : kc;
-        const int first = k0 == 0, final = h && k0 + kn == K;
+        const int first = k0 == 0;
 #if GRU_UNITS == 8 /* R is a multiple of MR_GRU (4) */
-        (void)final;
         for (int o = 0; o < VL; o += GRU_UNITS)
             for (int64_t i = 0; i < R; i += MR_GRU)
                 tile_gru_half(a + i * lda + k0, lda, kn, wb + k0 * 48, h, first, acc + i, o);
@@ -658,6 +657,7 @@ static inline __attribute__((always_inline)) void gru_phase(const float *restric
         }
     }
 #else
+        const int final = h && k0 + kn == K;
         for (int64_t i = 0; i < R; i += MR_GRU) {
             const int mr = tile_rows(R - i, MR_GRU);
             const float *ai = a + i * lda + k0, *wk = wb + k0 * 48;
@@ -690,7 +690,8 @@ static int64_t head_pad(const rssm_weights *w) {
 #define LM_PATH "portable-16-byte"
 #endif
 const char *rssm_build(void) {
-    return LM_PATH " MR=" LM_STR(MR) " MR_GRU=" LM_STR(MR_GRU) " DENSE_NV=" LM_STR(DENSE_NV) " MR_PAIR=" LM_STR(MR_PAIR) " GRU_UNITS=" LM_STR(GRU_UNITS) " GRU_KC=" LM_STR(GRU_KC);
+    return LM_PATH " MR=" LM_STR(MR) " MR_GRU=" LM_STR(MR_GRU) " DENSE_NV=" LM_STR(DENSE_NV) " MR_PAIR=" LM_STR(MR_PAIR)
+        " GRU_UNITS=" LM_STR(GRU_UNITS) " GRU_KC=" LM_STR(GRU_KC);
 }
 
 int64_t rssm_workspace(const rssm_weights *w, int64_t R, int64_t H) {
