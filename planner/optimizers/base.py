@@ -69,6 +69,9 @@ class Optimizer:
         self.high = torch.broadcast_to(torch.as_tensor(high, dtype=torch.float32, device=self.device), self.shape)
         if not (torch.isfinite(self.low).all() and torch.isfinite(self.high).all() and (self.low < self.high).all()):
             raise ValueError("bounds must be finite with low < high everywhere")
+        # computed once: the bounds never change, and tell/ask read these every iteration
+        self._center = (self.low + self.high) / 2
+        self._half_width = (self.high - self.low) / 2
         self.seed = int(seed)
         self._check_options()
         self.generator = torch.Generator(device=self.device)
@@ -110,10 +113,10 @@ class Optimizer:
             )
         returns = self.sanitize(returns)
         self.evaluations += int(candidates.shape[0])
-        best = int(torch.argmax(returns))
-        if returns[best].item() > self.best_return:
-            self.best_return = float(returns[best].item())
-            self.best_candidate = candidates[best].detach().clone()
+        top = float(returns.max())
+        if top > self.best_return:
+            self.best_return = top
+            self.best_candidate = candidates[int(torch.argmax(returns))].detach().clone()
         self._tell(candidates.detach(), returns)
 
     def solution(self) -> Tensor:
@@ -152,9 +155,7 @@ class Optimizer:
     @staticmethod
     def sanitize(returns: Tensor) -> Tensor:
         """Returns as float32 with NaN and ±inf made the worst possible (-inf); a copy."""
-        returns = returns.detach().to(torch.float32).clone()
-        returns[~torch.isfinite(returns)] = -math.inf
-        return returns
+        return torch.nan_to_num(returns.detach().to(torch.float32), nan=-math.inf, posinf=-math.inf, neginf=-math.inf)
 
     def randn(self, *lead: int) -> Tensor:
         """Standard normal noise ``[*lead, *shape]`` from the optimizer's generator."""
@@ -170,13 +171,13 @@ class Optimizer:
 
     @property
     def center(self) -> Tensor:
-        """The middle of the box, ``[*shape]``."""
-        return (self.low + self.high) / 2
+        """The middle of the box, ``[*shape]`` (read-only: shared by every caller)."""
+        return self._center
 
     @property
     def half_width(self) -> Tensor:
-        """Half the box's width, ``[*shape]``."""
-        return (self.high - self.low) / 2
+        """Half the box's width, ``[*shape]`` (read-only: shared by every caller)."""
+        return self._half_width
 
     def shift_time(self, x: Tensor, steps: int, fill: Tensor | float, axis: int = 0) -> Tensor:
         """``x`` with its time axis ``axis`` moved forward by ``steps``; the end padded with ``fill``.
@@ -229,5 +230,8 @@ class Optimizer:
 def top_finite(candidates: Tensor, returns: Tensor, k: int) -> tuple[Tensor, Tensor]:
     """The best ``k`` candidates ``[≤k, *shape]`` and returns, best first, leaving out non-finite returns."""
     values, index = torch.topk(returns, min(k, returns.shape[0]))
+    # sorted, NaN counting as the largest: when both ends are finite, all are (the common case, no mask)
+    if values.numel() and math.isfinite(values[0]) and math.isfinite(values[-1]):
+        return candidates[index], values
     keep = torch.isfinite(values)
     return candidates[index[keep]], values[keep]

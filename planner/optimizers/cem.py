@@ -70,8 +70,10 @@ class DiagonalGaussian(Optimizer):
     def refit(self, mean: Tensor, std: Tensor) -> None:
         """Move the distribution toward a fitted ``mean``/``std`` with smoothing α, std floored at ``min_std``."""
         alpha = float(self.options["alpha"])
-        self.mean = alpha * self.mean + (1 - alpha) * mean
-        self.std = torch.maximum(alpha * self.std + (1 - alpha) * std, self.min_std)
+        if alpha:
+            mean, std = alpha * self.mean + (1 - alpha) * mean, alpha * self.std + (1 - alpha) * std
+        self.mean = mean  # with α = 0 the fit itself: 0·old + 1·fit is the fit (NaN/inf never reach here)
+        self.std = torch.maximum(std, self.min_std)
 
     def refit_elites(self, elites: Tensor, mean: Tensor | None = None, std: Tensor | None = None) -> None:
         """``refit`` to elites ``[k, *shape]``: their ``mean`` and ``std`` (default: the plain mean and

@@ -112,12 +112,13 @@ class LatentEvaluator:
                               for x in self.state))  # fmt: skip
         states, rewards = self._imagine(start, actions, keep_states=decode or self.value)
         rewards = rewards.reshape(e, n, m, H)
-        per_particle = (rewards * self._weights).sum(-1)  # [e, n, m]
+        # γ = 1 weighs every step by exactly 1: the same sums without the product's pass
+        per_particle = (rewards if self.discount == 1.0 else rewards * self._weights).sum(-1)  # [e, n, m]
         if self.value:
             assert states is not None
             last = LatentState(states.deter[:, -1], states.stoch[:, -1])
             per_particle = per_particle + self.discount**H * self.model.value(last).reshape(e, n, m)
-        returns = per_particle.mean(-1)
+        returns = per_particle[..., 0] if m == 1 else per_particle.mean(-1)  # the mean of one is itself
         stderr = per_particle.std(-1, correction=1) / math.sqrt(m) if m > 1 else None
         shown = None
         if decode:

@@ -36,6 +36,7 @@ On CUDA the eager path runs (``chunk=None`` for one chunk); a CUDA-graphs captur
 from __future__ import annotations
 
 import ctypes
+import functools
 import math
 import threading
 import weakref
@@ -154,8 +155,15 @@ _CACHE: weakref.WeakKeyDictionary[nn.Module, tuple[tuple[tuple[int, int], ...], 
 
 
 def _key(model: RSSM) -> tuple[tuple[int, int], ...]:
-    mods = (model.pre_gru, model.gru, model.prior_net, model.reward_head)
-    return tuple((id(p), p._version) for m in mods for p in m.parameters())
+    # A plain walk of the modules' own dicts: checked every evaluation, and ``Module.parameters()``'s generators
+    # cost ten times as much (a replaced submodule or parameter still changes the key).
+    key: list[tuple[int, int]] = []
+    todo: list[nn.Module] = [model.pre_gru, model.gru, model.prior_net, model.reward_head]
+    while todo:
+        m = todo.pop()
+        key.extend((id(p), p._version) for p in m._parameters.values() if p is not None)
+        todo.extend(c for c in m._modules.values() if c is not None)
+    return tuple(key)
 
 
 def fused_weights(model: RSSM) -> FusedRSSM:
@@ -360,6 +368,7 @@ def _chunk_rewards(
 BLOCK_ROWS = tuple(range(252, 0, -4))
 
 
+@functools.lru_cache(maxsize=256)  # asked every evaluation with the same few (batch, threads)
 def block_rows(batch: int, threads: int = 1) -> int:
     """The row block for ``batch`` rows split over ``threads``: the largest whose busiest thread computes at most
     1 % more rows (padding included) than the best choice would (B=1000: 252, 4 blocks, 1008 rows; B=100: one
