@@ -96,3 +96,42 @@ def test_the_value_flag_trains_a_head_that_loads_and_must_match_on_resume(tiny_d
     refused = run_script("train_model", *common, "--steps", 5, "--value", "off", "--resume")
     assert "--value off differs from the run" in one_line_error(refused, 2, "train_model")
     assert read_checkpoint(out)["step"] == 3
+
+
+def test_run_mpc_plans_with_or_without_the_value_and_records_which(tiny_dataset: Path, tmp_path: Path) -> None:
+    import json
+
+    trained = {}
+    for value in ("on", "off"):
+        trained[value] = tmp_path / f"model-{value}"
+        r = run_script("train_model", "--data", tiny_dataset, "--out", trained[value], "--preset", "tiny", "--rerun",
+                       "off", "--threads", "1", "--steps", 2, "--value", value)  # fmt: skip
+        assert r.returncode == 0, r.stderr[-2000:]
+    common = ["--preset", "tiny", "--episodes", 1, "--episode-steps", 40, "--rerun", "off", "--threads", "1"]
+    settings = {}
+    for value in ("on", "off"):
+        out = tmp_path / f"mpc-{value}"
+        r = run_script("run_mpc", "--model", trained["on"], "--value", value, "--out", out, *common)
+        assert r.returncode == 0, r.stderr[-2000:]
+        settings[value] = json.loads((out / "results.json").read_text())["settings"]["value"]
+    assert settings == {"on": True, "off": False}
+    without = run_script("run_mpc", "--model", trained["off"], "--value", "off", "--out", tmp_path / "x", *common)
+    assert "has no value head" in one_line_error(without, 2, "run_mpc")
+    sim = run_script("run_mpc", "--model", "sim", "--task", "cartpole-swingup", "--value", "on", "--out",
+                     tmp_path / "y", *common)  # fmt: skip
+    assert "applies to a trained model only" in one_line_error(sim, 2, "run_mpc")
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+@pytest.mark.parametrize("value", [True, False])
+def test_the_latent_agent_plans_with_the_value_only_when_asked(value: bool) -> None:
+    import numpy as np
+
+    from planner import make_optimizer
+    from planner.mpc import MPC
+    from world_model.agents.agent import LatentAgent
+
+    agent = LatentAgent(model(True), MPC(make_optimizer("cem", (3, 1), population=8, elites=2, iterations=1)),
+                        value=value)  # fmt: skip
+    agent(np.zeros(5, np.float32))
+    assert agent.evaluator is not None and agent.evaluator.value is value

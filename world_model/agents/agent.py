@@ -33,10 +33,11 @@ class LatentAgent:
         mpc: the controller, one environment, optimizers of shape ``(H, A)``.
         particles: imagined rollouts per candidate (m), averaged into the return.
         seed: seeds the imagination noise.
+        value: with a value head, add V(s_H) to each imagined return (False: the imagined rewards alone).
     """
 
-    def __init__(self, model: RSSM, mpc: MPC, particles: int = 1, seed: int = 0) -> None:
-        self.model, self.mpc, self.particles, self.seed = model, mpc, particles, seed
+    def __init__(self, model: RSSM, mpc: MPC, particles: int = 1, seed: int = 0, value: bool = True) -> None:
+        self.model, self.mpc, self.particles, self.seed, self.value = model, mpc, particles, seed, value
         self.reset()
 
     def reset(self) -> None:
@@ -56,7 +57,7 @@ class LatentAgent:
         self.belief = self.model.filter_step(prev, self._last_action, o)
         self.evaluator = LatentEvaluator(
             self.model, self.belief, self.mpc.shape[0], particles=self.particles,
-            seed=self.seed * 1_000_003 + self._decision,
+            seed=self.seed * 1_000_003 + self._decision, value=self.value,
         )
         action = self.mpc.act(self.evaluator, callback=callback)
         self._last_action = action.to(device).reshape(1, -1)

@@ -26,7 +26,7 @@ from world_model.presets import PRESET_NAMES
 RESULTS = "results.json"
 #: What only the planner uses: refused with --policy.
 PLANNER_FLAGS = ("--optimizer", "--preset", "--horizon", "--population", "--elites", "--iterations", "--warm-start",
-                 "--opt", "--noise", "--particles")
+                 "--opt", "--noise", "--particles", "--value")
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -46,6 +46,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--noise", type=float, default=None, help="std of Gaussian noise on executed actions (default 0)")
     p.add_argument("--particles", type=positive_int, default=None,
                    help="imagined rollouts per candidate (model only; default 1)")
+    p.add_argument("--value", choices=("on", "off"), default=None,
+                   help="a model with a value head: add V(s_H) at the horizon's end (on, default) or score by the "
+                        "imagined rewards alone (off)")
     p.add_argument("--policy", type=Path, default=None, help="run this policy_search.py policy.pt, no planning")
     p.add_argument("--policy-prior", type=Path, default=None,
                    help="plan, with this policy's rollout among the candidates and the search started there")
@@ -76,6 +79,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         raise UsageError("--action-repeat applies to --model sim only; a trained model fixes its repeat")
     if args.model == "sim" and args.task is None:
         raise UsageError("--task is required with --model sim")
+    if args.model == "sim" and args.value is not None:
+        raise UsageError(f"--value {args.value} applies to a trained model only; the simulator has no value head")
     if args.model == "sim" and particles_given:
         raise UsageError("--particles applies to a trained model only; the simulator is deterministic")
     if args.policy is not None and args.policy_prior is not None:
@@ -154,12 +159,17 @@ def main(argv: list[str] | None = None) -> int:
             f"but --task {env.task} gives {list(env.obs_shape)}"
         )
     mpc, settings = build_planner(args, tuple(env.action_shape), env.action_low, env.action_high)
+    if model is not None and model.value_head is None and args.value is not None:
+        raise UsageError(f"--value {args.value}: the model in {args.model} has no value head "
+                         "(trained without --value on)")
+    if model is not None and model.value_head is not None:
+        settings["value"] = args.value != "off"
 
     from world_model.agents.agent import LatentAgent, SimulatorAgent
 
     # --threads bounds MuJoCo's rollout threads too (default 2 when torch picks its own count).
     agent = (SimulatorAgent(env, mpc, repeat, nthread=args.threads or 2) if model is None
-             else LatentAgent(model, mpc, particles=args.particles, seed=args.seed))
+             else LatentAgent(model, mpc, particles=args.particles, seed=args.seed, value=args.value != "off"))
     rollout_threads = agent.evaluator.nthread if model is None else None
     if args.policy is not None or args.policy_prior is not None:
         from world_model.agents.policy_eval import apply_policy_flags
