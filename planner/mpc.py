@@ -71,6 +71,8 @@ class MPC:
             ``[H, A]`` (e.g. a policy's rollout from the current state) or None. It becomes the last
             candidate of the decision's first batch, and families with a data-space mean (CEM, iCEM,
             MPPI, rank ES) start their distribution there (``Optimizer.start_at``).
+        prior_start: False keeps the prior as a candidate only: the distribution starts where it would
+            without one (the warm start's shifted plan), as TD-MPC2 mixes its policy's samples in.
     """
 
     def __init__(
@@ -82,6 +84,7 @@ class MPC:
         noise_std: float = 0.0,
         seed: int = 0,
         prior: Callable[[], Tensor | None] | None = None,
+        prior_start: bool = True,
     ) -> None:
         if envs < 1:
             raise ValueError(f"envs must be >= 1, got {envs}")
@@ -104,7 +107,7 @@ class MPC:
             raise ValueError(f"noise_std must be >= 0, got {noise_std}")
         if prior is not None and envs != 1:
             raise ValueError(f"a prior plans one environment, this MPC plans {envs}")
-        self.prior = prior
+        self.prior, self.prior_start = prior, bool(prior_start)
         self.envs = envs
         self.iterations = iterations
         self.warm_start = warm_start
@@ -198,7 +201,8 @@ class MPC:
         opt = self.optimizers[0]
         prior = opt.clip(torch.as_tensor(prior, dtype=torch.float32, device=opt.device))
         assert tuple(prior.shape) == opt.shape, f"prior must be {list(opt.shape)}, got {list(prior.shape)}"
-        opt.start_at(prior)
+        if self.prior_start:
+            opt.start_at(prior)
         return prior
 
     def _fallback_plans(self) -> Tensor:

@@ -197,18 +197,27 @@ def add_train_config_args(p: argparse.ArgumentParser) -> None:
         g.add_argument("--" + name.replace("_", "-"), type=kind, default=None, help=text)
     g.add_argument("--value", choices=("on", "off"), default=None,
                    help="a value head, learned by TD(lambda) and added at the planning horizon's end")
+    g.add_argument("--actor", choices=("on", "off"), default=None,
+                   help="an actor head learned in imagination (Dreamer's); the value head (implied) then learns "
+                        "the actor's return, and planning adds the actor's plan as a candidate")
 
 
 def model_config_from_args(args: argparse.Namespace, config: Any, resumed_from: Path | None = None) -> Any:
-    """The preset's RSSMConfig with ``--value`` applied; resuming (``resumed_from``, ``config`` the run's),
-    a ``--value`` other than the run's is refused."""
-    given = getattr(args, "value", None)
-    if given is None:
-        return config
+    """The preset's RSSMConfig with ``--value`` and ``--actor`` applied (``--actor on`` implies the value head);
+    resuming (``resumed_from``, ``config`` the run's), a value other than the run's is refused."""
+    value, actor = getattr(args, "value", None), getattr(args, "actor", None)
+    if actor == "on" and value == "off":
+        raise UsageError("--actor on needs the value head: drop --value off (--actor on implies --value on)")
     if resumed_from is not None:
-        refuse_changed("--value", given, "on" if config.value else "off", resumed_from)
+        for flag, given, saved in (("--value", value, config.value), ("--actor", actor, config.actor)):
+            if given is not None:
+                refuse_changed(flag, given, "on" if saved else "off", resumed_from)
         return config
-    return dataclasses.replace(config, value=given == "on")
+    if value is not None:
+        config = dataclasses.replace(config, value=value == "on")
+    if actor is not None:
+        config = dataclasses.replace(config, actor=actor == "on", value=config.value or actor == "on")
+    return config
 
 
 def train_config_from_args(args: argparse.Namespace, config: Any, resumed_from: Path | None = None) -> Any:

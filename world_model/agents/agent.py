@@ -34,11 +34,31 @@ class LatentAgent:
         particles: imagined rollouts per candidate (m), averaged into the return.
         seed: seeds the imagination noise.
         value: with a value head, add V(s_H) to each imagined return (False: the imagined rewards alone).
+        actor: with an actor head, its plan (its mean actions along the prior's mean path from the belief) is
+            a candidate of every decision's first iteration (the search still starts from the warm start).
     """
 
-    def __init__(self, model: RSSM, mpc: MPC, particles: int = 1, seed: int = 0, value: bool = True) -> None:
+    def __init__(self, model: RSSM, mpc: MPC, particles: int = 1, seed: int = 0, value: bool = True,
+                 actor: bool = True) -> None:  # fmt: skip
         self.model, self.mpc, self.particles, self.seed, self.value = model, mpc, particles, seed, value
+        self.actor = bool(actor) and model.actor_head is not None
+        if self.actor:
+            if mpc.prior is not None:
+                raise ValueError("the MPC has a prior already; an actor-head model plans with its own (actor=False)")
+            mpc.prior, mpc.prior_start = self.actor_plan, False
         self.reset()
+
+    @torch.no_grad()
+    def actor_plan(self) -> torch.Tensor | None:
+        """``[H, A]``: the actor's mean action at each state of the prior's mean path from the belief."""
+        if self.belief is None:
+            return None
+        state, actions = self.belief, []
+        for _ in range(self.mpc.shape[0]):
+            action = self.model.policy(state)
+            actions.append(action[0])
+            state = self.model.prior_step(state, action)
+        return torch.stack(actions)
 
     def reset(self) -> None:
         """Start an episode: the belief is rebuilt from the next (reset) observation."""

@@ -26,7 +26,7 @@ from world_model.presets import PRESET_NAMES
 RESULTS = "results.json"
 #: What only the planner uses: refused with --policy.
 PLANNER_FLAGS = ("--optimizer", "--preset", "--horizon", "--population", "--elites", "--iterations", "--warm-start",
-                 "--opt", "--noise", "--particles", "--value")
+                 "--opt", "--noise", "--particles", "--value", "--actor")
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -49,6 +49,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--value", choices=("on", "off"), default=None,
                    help="a model with a value head: add V(s_H) at the horizon's end (on, default) or score by the "
                         "imagined rewards alone (off)")
+    p.add_argument("--actor", choices=("on", "off"), default=None,
+                   help="a model with an actor head: its plan is a candidate of every decision (on, default) or not")
     p.add_argument("--policy", type=Path, default=None, help="run this policy_search.py policy.pt, no planning")
     p.add_argument("--policy-prior", type=Path, default=None,
                    help="plan, with this policy's rollout among the candidates and the search started there")
@@ -79,8 +81,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         raise UsageError("--action-repeat applies to --model sim only; a trained model fixes its repeat")
     if args.model == "sim" and args.task is None:
         raise UsageError("--task is required with --model sim")
-    if args.model == "sim" and args.value is not None:
-        raise UsageError(f"--value {args.value} applies to a trained model only; the simulator has no value head")
+    for flag, given in (("--value", args.value), ("--actor", args.actor)):
+        if args.model == "sim" and given is not None:
+            raise UsageError(f"{flag} {given} applies to a trained model only; the simulator has no such head")
     if args.model == "sim" and particles_given:
         raise UsageError("--particles applies to a trained model only; the simulator is deterministic")
     if args.policy is not None and args.policy_prior is not None:
@@ -162,14 +165,23 @@ def main(argv: list[str] | None = None) -> int:
     if model is not None and model.value_head is None and args.value is not None:
         raise UsageError(f"--value {args.value}: the model in {args.model} has no value head "
                          "(trained without --value on)")
+    if model is not None and model.actor_head is None and args.actor is not None:
+        raise UsageError(f"--actor {args.actor}: the model in {args.model} has no actor head "
+                         "(trained without --actor on)")
+    if model is not None and model.actor_head is not None and args.actor != "off" and args.policy_prior is not None:
+        raise UsageError(f"--policy-prior {args.policy_prior}: the model's actor plans as the prior already; "
+                         "add --actor off to use this policy instead")
     if model is not None and model.value_head is not None:
         settings["value"] = args.value != "off"
+    if model is not None and model.actor_head is not None:
+        settings["actor"] = args.actor != "off"
 
     from world_model.agents.agent import LatentAgent, SimulatorAgent
 
     # --threads bounds MuJoCo's rollout threads too (default 2 when torch picks its own count).
     agent = (SimulatorAgent(env, mpc, repeat, nthread=args.threads or 2) if model is None
-             else LatentAgent(model, mpc, particles=args.particles, seed=args.seed, value=args.value != "off"))
+             else LatentAgent(model, mpc, particles=args.particles, seed=args.seed, value=args.value != "off",
+                               actor=args.actor != "off"))
     rollout_threads = agent.evaluator.nthread if model is None else None
     if args.policy is not None or args.policy_prior is not None:
         from world_model.agents.policy_eval import apply_policy_flags

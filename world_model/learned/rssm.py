@@ -67,6 +67,10 @@ class RSSMConfig:
     value: bool = False
     """A value head V(s) (the reward head's shape) that planning adds at the horizon's end: the return
     the data's policy earned after state s, learned by TD(λ) on the filtered states (``TrainConfig.value_*``)."""
+    actor: bool = False
+    """An actor head π(a | s) (a tanh-squashed diagonal Gaussian, actions in [-1, 1]) learned in imagination, as
+    Dreamer's: it maximizes the λ-return of its own imagined rollouts, and the value head (needed) then learns
+    the actor's return on those rollouts instead of the data's. Planning adds the actor's plan as a candidate."""
 
 
 class LatentState(NamedTuple):
@@ -144,8 +148,11 @@ class RSSM(nn.Module):
         embed: int = 200,
         depth: int = 32,
         value: bool = False,
+        actor: bool = False,
     ) -> None:
         super().__init__()
+        if actor and not value:
+            raise ValueError("an actor head needs the value head (value=True): it maximizes the value's λ-return")
         if obs_kind not in OBS_KINDS:
             raise ValueError(f"obs_kind must be one of {OBS_KINDS}, got {obs_kind!r}")
         obs_shape = tuple(int(s) for s in obs_shape)
@@ -176,12 +183,14 @@ class RSSM(nn.Module):
         self.register_buffer("obs_std", torch.ones(norm_shape))
         # Last, so that the other layers draw the same initial weights with or without it.
         self.value_head: nn.Module | None = mlp(feat, hidden, layers, 1) if value else None
+        self.actor_head: nn.Module | None = mlp(feat, hidden, layers, 2 * self.action_dim) if actor else None
 
     @classmethod
     def from_config(cls, config: RSSMConfig, obs_kind: str, obs_shape: tuple[int, ...], action_dim: int) -> RSSM:
         return cls(
             obs_kind, obs_shape, action_dim, deter=config.deter, stoch=config.stoch, hidden=config.hidden,
             layers=config.layers, min_std=config.min_std, embed=config.embed, depth=config.depth, value=config.value,
+            actor=config.actor,
         )  # fmt: skip
 
     @property
@@ -232,9 +241,29 @@ class RSSM(nn.Module):
             raise ValueError("this RSSM has no value head (RSSMConfig.value=False)")
         return self.value_head(states.features()).squeeze(-1)
 
+    def policy(self, states: LatentState, noise: Tensor | None = None) -> Tensor:
+        """The actor's action ``[*B, A]`` in [-1, 1]: tanh(μ + σ · ``noise``), or tanh(μ) without noise
+        (``RSSMConfig.actor``; ValueError without the head)."""
+        if self.actor_head is None:
+            raise ValueError("this RSSM has no actor head (RSSMConfig.actor=False)")
+        mean, std = self.policy_gaussian(states)
+        return torch.tanh(mean if noise is None else mean + std * noise)
+
+    def policy_gaussian(self, states: LatentState) -> Gaussian:
+        """The actor's Gaussian before the tanh, ``[*B, A]`` each (std floored at 0.1: it never stops exploring)."""
+        assert self.actor_head is not None, "this RSSM has no actor head"
+        mean, raw = self.actor_head(states.features()).chunk(2, -1)
+        return Gaussian(mean, F.softplus(raw) + 0.1)
+
+    def head_parameters(self) -> list[nn.Parameter]:
+        """The value and actor heads' parameters (learned apart from the world model)."""
+        heads = [h for h in (self.value_head, self.actor_head) if h is not None]
+        return [p for h in heads for p in h.parameters()]
+
     def model_parameters(self) -> list[nn.Parameter]:
-        """Every parameter but the value head's (the world model proper: its gradient norm is clipped apart)."""
-        skip = set() if self.value_head is None else {id(p) for p in self.value_head.parameters()}
+        """Every parameter but the value and actor heads' (the world model proper: its gradient norm is clipped
+        apart)."""
+        skip = {id(p) for p in self.head_parameters()}
         return [p for p in self.parameters() if id(p) not in skip]
 
     # ------------------------------------------------------------------ transition

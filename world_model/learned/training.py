@@ -59,6 +59,15 @@ class TrainConfig:
     """λ of its TD(λ) targets: 1 is the sequence's discounted reward sum bootstrapped at its end, 0 one-step TD."""
     value_scale: float = 1.0
     """Weight of the value term."""
+    actor_horizon: int = 15
+    """Decisions the actor imagines from each filtered state (models with ``RSSMConfig.actor``; Dreamer's 15)."""
+    actor_lr: float = 8e-5
+    """Adam learning rate of the actor head (Dreamer v1's; the value head keeps ``lr``)."""
+    actor_entropy: float = 1e-4
+    """Weight of the actor's entropy bonus (of its Gaussian before the tanh)."""
+    actor_starts: int = 128
+    """Filtered states of each batch the actor imagines from, evenly spaced over its B·L (0: all of them). Its
+    imagination costs ~7x a world-model update from all 512 of the ``cpu`` preset's."""
     openloop_horizon: int = 12
     """Steps rewards are predicted open loop in validation (PlaNet's planning horizon)."""
     on_nonfinite: str = "stop"
@@ -119,10 +128,53 @@ def elbo(
     kl = kl_divergence(out.posterior, out.prior).mean()
     loss = obs_nll + config.reward_scale * reward_nll + config.kl_scale * kl_term(out.posterior, out.prior, config)
     parts = {"loss": loss, "obs_nll": obs_nll, "reward_nll": reward_nll, "kl": kl}  # "loss": the world model's
-    if model.value_head is not None:  # minimized with the rest, reported apart (its scale is the return's)
+    if model.actor_head is not None:  # the value learns the actor's imagined return instead (train_step)
+        parts["actor_loss"], parts["value_loss"] = actor_critic_losses(model, out.states.detach(), config, generator)
+        loss = loss + config.value_scale * parts["value_loss"]  # the actor's term is applied apart (train_step)
+    elif model.value_head is not None:  # minimized with the rest, reported apart (its scale is the return's)
         parts["value_loss"] = value_loss(model, out.states.detach(), reward, config)
         loss = loss + config.value_scale * parts["value_loss"]
     return loss, parts
+
+
+def actor_critic_losses(model: RSSM, starts: LatentState, config: TrainConfig,
+                        generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:  # fmt: skip
+    """Dreamer's actor and value losses from the (detached) filtered states ``starts [B, L]``.
+
+    From every start the actor imagines ``actor_horizon`` decisions through the prior (sampled states, its own
+    sampled actions); rewards and values along them give TD(λ) returns. The actor loss is minus their
+    γ^t-weighted mean (its gradient flows back through the imagined dynamics, analytic as in Dreamer v1) minus
+    the entropy bonus; the value loss regresses V on the detached imagined states to the detached returns.
+    Only the actor head may take the actor loss's gradient (``train_step`` keeps it from the world model and the
+    value head, whose weights it reads)."""
+    assert model.actor_head is not None and model.value_head is not None, "needs the actor and value heads"
+    state = LatentState(*(x.reshape(-1, x.shape[-1]) for x in starts))
+    total = state.deter.shape[0]
+    if 0 < config.actor_starts < total:
+        pick = torch.linspace(0, total - 1, config.actor_starts, device=state.deter.device).round().long()
+        state = LatentState(state.deter[pick], state.stoch[pick])
+    H, N, A = config.actor_horizon, state.deter.shape[0], model.action_dim
+    dev = state.deter.device
+    action_noise = torch.randn((H, N, A), generator=generator, device=dev)
+    state_noise = torch.randn((H, N, model.stoch_size), generator=generator, device=dev)
+    deters, stochs, entropy = [state.deter], [state.stoch], []
+    for t in range(H):
+        gauss = model.policy_gaussian(state)
+        entropy.append(gauss.std.log().sum(-1))
+        action = torch.tanh(gauss.mean + gauss.std * action_noise[t])
+        state = model.prior_step(state, action, state_noise[t])
+        deters.append(state.deter)
+        stochs.append(state.stoch)
+    traj = LatentState(torch.stack(deters, 1), torch.stack(stochs, 1))  # [N, H + 1]
+    reward = model.reward(traj)  # reward[:, t + 1] is the reward of the action that left state t
+    value = model.value(traj)
+    returns = lambda_returns(reward, value, config.value_discount, config.value_lambda)  # [N, H]
+    weights = config.value_discount ** torch.arange(H, device=dev, dtype=returns.dtype)
+    actor_loss = -(returns * weights).mean() - config.actor_entropy * torch.stack(entropy, 1).mean()
+    detached = traj.detach()
+    v = model.value(LatentState(detached.deter[:, :-1], detached.stoch[:, :-1]))
+    value_loss = 0.5 * (v - returns.detach()).pow(2).mean()
+    return actor_loss, value_loss
 
 
 def lambda_returns(reward: Tensor, value: Tensor, discount: float, lam: float) -> Tensor:
@@ -182,7 +234,13 @@ def detach_gaussian(g: Gaussian) -> Gaussian:
 
 
 def make_adam(model: RSSM, config: TrainConfig) -> torch.optim.Adam:
-    return torch.optim.Adam(model.parameters(), lr=config.lr, eps=config.eps)
+    """Adam over every parameter at ``lr``; with an actor head, its parameters in a second group at ``actor_lr``."""
+    if model.actor_head is None:
+        return torch.optim.Adam(model.parameters(), lr=config.lr, eps=config.eps)
+    actor = {id(p) for p in model.actor_head.parameters()}
+    rest = [p for p in model.parameters() if id(p) not in actor]
+    return torch.optim.Adam([{"params": rest}, {"params": list(model.actor_head.parameters()), "lr": config.actor_lr}],
+                            lr=config.lr, eps=config.eps)  # fmt: skip
 
 
 def train_step(
@@ -200,11 +258,18 @@ def train_step(
     obs, action, reward = batch_tensors(model, batch)
     loss, parts = elbo(model, obs, action, reward, config, generator)
     optimizer.zero_grad(set_to_none=True)
+    actor_grads = None
+    if model.actor_head is not None:  # the actor's loss reads the world model and the value: only the actor takes it
+        actor_grads = torch.autograd.grad(parts["actor_loss"], list(model.actor_head.parameters()))
     loss.backward()
-    # The value head's gradient is clipped on its own, so that it never scales the world model's.
+    if actor_grads is not None:
+        for param, grad in zip(model.actor_head.parameters(), actor_grads, strict=True):
+            param.grad = grad
+    # The heads' gradients are clipped on their own, so that they never scale the world model's.
     norm = torch.nn.utils.clip_grad_norm_(model.model_parameters(), config.grad_clip)
-    if model.value_head is not None:
-        torch.nn.utils.clip_grad_norm_(model.value_head.parameters(), config.grad_clip)
+    for head in (model.value_head, model.actor_head):
+        if head is not None:
+            torch.nn.utils.clip_grad_norm_(head.parameters(), config.grad_clip)
     names = [*parts, "grad_norm"]
     values = dict(zip(names, torch.stack([*[p.detach() for p in parts.values()], norm]).tolist(), strict=True))
     finite = all(math.isfinite(v) for v in values.values())
