@@ -145,3 +145,13 @@ def test_the_six_task_summary_ships_seed_0s_weights_and_names_the_grid_flags(who
     plan = run_script("run_mpc", "--model", shipped.parent, "--preset", "tiny", "--episodes", 1, "--episode-steps", 16,
                       "--rerun", "off", "--out", tmp_path / "eval")  # fmt: skip
     assert plan.returncode == 0, plan.stderr[-2000:]
+    # A new machine's RUNS lacks the run: the summary still counts it from OUT's committed outputs and keeps the
+    # grid's flags, and the shipped weights stay as they are.
+    before = shipped.read_bytes()
+    r = subprocess.run([sys.executable, str(tool), "--runs", str(tmp_path / "new-runs"), "--out", str(out)],
+                       capture_output=True, text=True, timeout=300, cwd=ROOT)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    again = json.loads((out / "summary.json").read_text())
+    assert again["rows"] == summary["rows"] and again["train_flags"] == flags, again
+    assert "| cartpole-swingup | 0 | done (800) |" in (out / "README.md").read_text()
+    assert shipped.read_bytes() == before

@@ -11,7 +11,8 @@ RUNS is the folder ``run.sh`` filled: ``RUNS/train/TASK/cem/sSEED`` (the online 
     summary.json, summary.md, curves.png                    the table and the six-panel figure
     README.md                                               which runs are done and which remain
 
-Runs that have not finished are listed as remaining and left out of every mean.
+Runs that have not finished are listed as remaining and left out of every mean. A run missing from RUNS
+whose outputs OUT already holds (an earlier machine's RUNS, lost with it) counts from those committed files.
 """
 
 from __future__ import annotations
@@ -60,7 +61,9 @@ def main() -> int:
     from world_model.sweep import SWEEP_FILE
 
     sweep_file = args.runs / "train" / SWEEP_FILE
-    flags = json.loads(sweep_file.read_text()).get("flags", []) if sweep_file.exists() else []
+    earlier = args.out / "summary.json"  # a new RUNS (a new machine) has no sweep.json until its sweep starts
+    flags = (json.loads(sweep_file.read_text()).get("flags", []) if sweep_file.exists() else
+             json.loads(earlier.read_text()).get("train_flags", []) if earlier.exists() else [])  # fmt: skip
 
     rows, status = [], []
     curves: dict[str, list[list[tuple[int, float]]]] = {}
@@ -70,6 +73,11 @@ def main() -> int:
             train = args.runs / "train" / task / "cem" / f"s{seed}"
             ev = args.runs / "eval" / task / "cem" / f"s{seed}"
             done_train, done_eval = (train / "complete.json").exists(), (ev / "complete.json").exists()
+            kept = args.out / "runs" / task / f"s{seed}"
+            if not done_train and (kept / "curve.csv").exists():  # committed by an earlier machine's summary
+                train, done_train = kept, True
+                if not done_eval and (kept / "results.json").exists():
+                    ev, done_eval = kept, True
             attempt = json.loads((train / "attempt.json").read_text()) if (train / "attempt.json").exists() else {}
             entry = {"task": task, "seed": seed, "trained": done_train, "evaluated": done_eval}
             if (train / "curve.csv").exists():
@@ -83,15 +91,16 @@ def main() -> int:
             target = args.out / "runs" / task / f"s{seed}"
             target.mkdir(parents=True, exist_ok=True)
             for name in ("curve.csv", "attempt.json"):  # attempt.json: the sweep's record (wall time, load)
-                if (train / name).exists():
+                if (train / name).exists() and train != target:
                     atomic.write_bytes(target / name, (train / name).read_bytes())
             pts = [(int(r["env_steps"]), float(r["eval_return"])) for r in curve if r.get("eval_return")]
             points.append(pts)
             evals_100k.append(pts[-1][1])
-            if seed == 0:
+            if seed == 0 and train != target:  # a committed run's weights are already shipped
                 export_weights(train, args.out / "models" / task)
             if done_eval:
-                atomic.write_bytes(target / "results.json", (ev / "results.json").read_bytes())
+                if ev != target:
+                    atomic.write_bytes(target / "results.json", (ev / "results.json").read_bytes())
                 finals.append(float(json.loads((ev / "results.json").read_text())["mean"]))
                 if seed == 0 and (ev / "video.gif").exists():
                     (args.out / "videos").mkdir(parents=True, exist_ok=True)
