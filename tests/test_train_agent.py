@@ -155,3 +155,25 @@ def test_the_six_task_summary_ships_seed_0s_weights_and_names_the_grid_flags(who
     assert again["rows"] == summary["rows"] and again["train_flags"] == flags, again
     assert "| cartpole-swingup | 0 | done (800) |" in (out / "README.md").read_text()
     assert shipped.read_bytes() == before
+
+
+def test_horizon_overrides_the_presets_plans_and_stays_with_the_run(whole: Path, tmp_path: Path) -> None:
+    """--horizon H plans H decisions ahead instead of the preset's (tiny: 6), so the planned episodes differ
+    from the same run at the preset's horizon; the checkpoint keeps H, a resume with another is refused."""
+    import torch
+
+    out = tmp_path / "h3"
+    r = run_script("train_agent", *ARGS, "--env-steps", 800, "--horizon", 3, "--out", out)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert torch.load(out / "latest.pt", weights_only=False)["extra"]["horizon"] == 3
+    assert torch.load(whole / "latest.pt", weights_only=False)["extra"]["horizon"] == 6
+    seeded, planned = slice(0, 2), slice(2, None)  # 2 random seed episodes, then planning
+    ours, theirs = curve(out), curve(whole)
+    assert [x["train_return"] for x in ours[seeded]] == [x["train_return"] for x in theirs[seeded]]
+    assert [x["train_return"] for x in ours[planned]] != [x["train_return"] for x in theirs[planned]]
+    err = one_line_error(run_script("train_agent", *ARGS, "--env-steps", 960, "--horizon", 4, "--out", out,
+                                    "--resume"), 2, "train_agent")  # fmt: skip
+    assert "--horizon 4 differs from the run" in err and "(3)" in err, err
+    again = run_script("train_agent", *ARGS, "--env-steps", 960, "--out", out, "--resume")
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert torch.load(out / "latest.pt", weights_only=False)["extra"]["horizon"] == 3

@@ -6,7 +6,9 @@
 #
 #   bash benchmarks/six-tasks/run.sh RUNS [WORKERS]        (TASKS="..." SEEDS="..." to run a part;
 #                                                          TRAIN_FLAGS="--value on" adds train-agent flags
-#                                                          for every task: a grid keeps the flags it began with)
+#                                                          for every task: a grid keeps the flags it began with;
+#                                                          PLAN_FLAGS="--horizon 4" goes to the loop and to the
+#                                                          final evaluation alike)
 #
 # Every step is idempotent: run it again after a kill and the grid continues (finished runs skipped,
 # unfinished train-agent runs resumed bit for bit).
@@ -16,10 +18,11 @@ WORKERS=${2:-2}
 TASKS=${TASKS:-"cartpole-swingup reacher-easy cheetah-run finger-spin ball_in_cup-catch walker-walk"}
 SEEDS=${SEEDS:-"0 1 2"}
 read -r -a TRAIN_FLAGS <<< "${TRAIN_FLAGS:-}"
+read -r -a PLAN_FLAGS <<< "${PLAN_FLAGS:-}"
 HERE=$(cd "$(dirname "$0")" && pwd)
 # shellcheck disable=SC2086
 python scripts/sweep.py --job train-agent --task $TASKS --seed $SEEDS --workers "$WORKERS" --out "$RUNS/train" \
-    -- --env-steps 100000 --preset cpu --rerun off "${TRAIN_FLAGS[@]}" || true   # a failed run is reported; the rest goes on
+    -- --env-steps 100000 --preset cpu --rerun off "${TRAIN_FLAGS[@]}" "${PLAN_FLAGS[@]}" || true   # a failed run is reported; the rest goes on
 # Evaluate only finished models (a run in progress has a latest.pt too).
 for task in $TASKS; do
   finished=""
@@ -29,7 +32,7 @@ for task in $TASKS; do
   [ -n "$finished" ] || continue
   # shellcheck disable=SC2086
   python scripts/sweep.py --job run-mpc --task "$task" --seed $finished --workers "$WORKERS" --out "$RUNS/eval" \
-      -- --model "$RUNS/train/{task}/cem/s{seed}" --preset cpu --episodes 10 --rerun off \
+      -- --model "$RUNS/train/{task}/cem/s{seed}" --preset cpu --episodes 10 --rerun off "${PLAN_FLAGS[@]}" \
       --video "$RUNS/eval/{task}/cem/s{seed}/video.gif" || true
 done
 python "$HERE/summarize_six.py" --runs "$RUNS" --out "$HERE"

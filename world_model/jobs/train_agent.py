@@ -45,6 +45,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--eval-every", type=positive_int, default=5000, help="env steps between evaluations (E)")
     p.add_argument("--episode-steps", type=positive_int, default=1000, help="env steps per episode (default 1000)")
     p.add_argument("--optimizer", default="cem", help="planner (default cem)")
+    p.add_argument("--horizon", type=positive_int, default=None,
+                   help="decisions the planner looks ahead (H; default the preset's)")
     p.add_argument("--noise", type=float, default=0.3, help="exploration noise std (default 0.3)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed (default 0)")
     p.add_argument("--threads", type=positive_int, default=None,
@@ -135,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
         raise UsageError("--device cuda: no CUDA device is available here; use --device cpu")
     device = torch.device(args.device)
     plan_preset = PRESETS[args.preset].planner
+    horizon = args.horizon or plan_preset.horizon  # a resumed run keeps its own (below)
     try:  # before building the environment: a misspelled optimizer is refused at once
         plan_options = options_for(args.optimizer, plan_preset)
     except ValueError as e:
@@ -162,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     def planner_for(index: int, noise: float) -> MPC:
         """Episode ``index``'s controller, seeded by (seed, index) so a resumed run replays it."""
         s = episode_seeds(args.seed, index)[1]
-        opt = make_optimizer(args.optimizer, shape=(plan_preset.horizon, *env.action_shape), low=env.action_low,
+        opt = make_optimizer(args.optimizer, shape=(horizon, *env.action_shape), low=env.action_low,
                              high=env.action_high, seed=s, device=device, **plan_options)
         return MPC(opt, warm_start=plan_preset.warm_start, noise_std=noise, seed=s + 1)
 
@@ -198,6 +201,27 @@ def main(argv: list[str] | None = None) -> int:
     def wall() -> float:
         return round(wall_before + time.perf_counter() - wall0, 1)
 
+    run = None  # a checkpoint exists only after the seed episodes
+    if args.resume and ckpt.exists():  # before the progress bar: a refusal is one line
+        try:
+            payload = read_checkpoint(ckpt)
+            check_spec(TaskSpec(**payload["spec"]), ckpt, spec.task, spec.obs_shape)
+        except (CheckpointError, TypeError, KeyError) as e:
+            raise RunError(f"cannot resume from {ckpt}: {e}") from None
+        if payload["extra"].get("preset") != args.preset:
+            raise UsageError(f"--preset {args.preset} differs from the run in {out} "
+                             f"({payload['extra'].get('preset')}); resume with the same preset")
+        # Runs from before --horizon existed planned with their preset's.
+        saved_horizon = int(payload["extra"].get("horizon", plan_preset.horizon))
+        _cli.refuse_changed("--horizon", args.horizon, saved_horizon, out)
+        horizon = saved_horizon
+        try:
+            run = resume_run(payload, ckpt, device,
+                             lambda c: _cli.train_config_from_args(args, c, resumed_from=out))
+        except CheckpointError as e:
+            raise RunError(f"cannot resume from {ckpt}: {e}") from None
+        _cli.model_config_from_args(args, run.model_config, resumed_from=out)
+        del payload
     rec = _recording.recording_from_args(args, out, "train_agent", layout="agent")
     with rec, StopFlag() as stop, tqdm(total=args.env_steps, unit="env step", dynamic_ncols=True,
                                   desc=env.task) as bar:
@@ -208,23 +232,7 @@ def main(argv: list[str] | None = None) -> int:
             store.append(ep)
         bar.update(store.num_env_steps - bar.n)
         # ---------------------------------------------------------------- model
-        if args.resume and ckpt.exists():
-            try:
-                payload = read_checkpoint(ckpt)
-                check_spec(TaskSpec(**payload["spec"]), ckpt, spec.task, spec.obs_shape)
-            except (CheckpointError, TypeError, KeyError) as e:
-                raise RunError(f"cannot resume from {ckpt}: {e}") from None
-            if payload["extra"].get("preset") != args.preset:
-                raise UsageError(f"--preset {args.preset} differs from the run in {out} "
-                                 f"({payload['extra'].get('preset')}); resume with the same preset")
-            try:
-                run = resume_run(payload, ckpt, device,
-                                 lambda c: _cli.train_config_from_args(args, c, resumed_from=out))
-            except CheckpointError as e:
-                raise RunError(f"cannot resume from {ckpt}: {e}") from None
-            _cli.model_config_from_args(args, run.model_config, resumed_from=out)
-            del payload
-        else:
+        if run is None:
             observations = [store.load(i)["obs"] for i in store.indices()[:S]] if spec.obs_kind == "proprio" else []
             run = new_run(model_config, config, spec, args.seed, device, observations)
         model, model_config, config = run.model, run.model_config, run.config
@@ -236,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
         def save(s: int, skipped: int = 0) -> None:
             save_checkpoint(ckpt, model, model_config, spec, step=s, train_config=config, optimizer=adam,
                             rng=capture_rng({"train": generator}),
-                            extra={"preset": args.preset, "seed": args.seed, "last": last})
+                            extra={"preset": args.preset, "horizon": horizon, "seed": args.seed, "last": last})
 
         def postfix() -> None:
             if not rows:
