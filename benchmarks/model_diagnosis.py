@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if not args.model.is_dir():
         raise _cli.UsageError(f"--model {args.model}: no such folder; give a train-model or train-agent OUT folder")
-    _cli.check_out(args.json.parent)
+    _cli.check_out(args.json.parent, "--json", args.json)
     torch.set_num_threads(args.threads)
     from world_model.learned.checkpoint import CheckpointError
 

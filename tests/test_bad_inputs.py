@@ -125,6 +125,8 @@ CASES: list[Case] = [
          "--noise must be a finite number >= 0"),
     case("run_mpc", "--task cartpole-swingup --model sim --rerun off --episodes 1 --out {file}/out", 2,
          "--out {file}/out is not writable (Not a directory: {file} is a file)"),
+    case("run_mpc", f"--task cartpole-swingup --model sim --video {{file}}/v.gif {MPC}", 2,
+         "--video {file}/v.gif (its folder {file}) exists and is not a folder"),
     case("run_mpc", f"--model {{missing}} {MPC}", 2, "no such folder; give 'sim' or a train-model OUT folder"),
     case("run_mpc", f"--model {{empty}} {MPC}", 2, "{empty}/latest.pt: no checkpoint there"),
     case("run_mpc", f"--model {{trunc_model}} {MPC}", 1, "latest.pt: unreadable or corrupt checkpoint"),

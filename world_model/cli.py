@@ -272,24 +272,26 @@ def unmark_complete(out: Path) -> None:
     (Path(out) / COMPLETE).unlink(missing_ok=True)
 
 
-def check_out(out: Path | None) -> None:
-    """Refuse an ``--out`` that can never be created or written, before any slow setup; creates nothing.
+def check_out(out: Path | None, flag: str = "--out", given: Path | None = None) -> None:
+    """Refuse an ``--out`` folder that can never be created or written, before any slow setup; creates nothing.
 
     ``prepare_out`` (which creates the folder) still runs once every input is checked; this only makes
-    the plain mistakes (a file, a path under a file, a read-only place) fail at once.
+    the plain mistakes (a file, a path under a file, a read-only place) fail at once. For a file's folder
+    (``--video``, ``--json``) ``flag`` names the option and ``given`` the file the user typed.
     """
     if out is None:
         return
     out = Path(out)
+    named = f"{flag} {given if given is not None else out}" + (f" (its folder {out})" if given is not None else "")
     if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out} exists and is not a folder")
+        raise UsageError(f"{named} exists and is not a folder")
     existing = out
     while not existing.exists() and existing != existing.parent:
         existing = existing.parent
     if not existing.is_dir():
-        raise UsageError(f"--out {out} is not writable (Not a directory: {existing} is a file)")
+        raise UsageError(f"{named} is not writable (Not a directory: {existing} is a file)")
     if not os.access(existing, os.W_OK):
-        raise UsageError(f"--out {out} is not writable (Permission denied on {existing})")
+        raise UsageError(f"{named} is not writable (Permission denied on {existing})")
 
 
 def check_task(task: str | None) -> None:

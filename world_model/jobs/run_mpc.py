@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.video is not None:
         if args.video.suffix.lower() != ".gif":
             raise UsageError(f"--video {args.video}: expected a .gif path (animated GIF is the format written)")
-        _cli.check_out(args.video.parent)
+        _cli.check_out(args.video.parent, "--video", args.video)
 
     import numpy as np
     import torch
