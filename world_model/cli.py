@@ -282,7 +282,7 @@ def check_out(out: Path | None, flag: str = "--out", given: Path | None = None) 
     if out is None:
         return
     out = Path(out)
-    named = f"{flag} {given if given is not None else out}" + (f" (its folder {out})" if given is not None else "")
+    named = f"{flag} {out}" if given is None else f"{flag} {given} (its folder {out})"
     if out.exists() and not out.is_dir():
         raise UsageError(f"{named} exists and is not a folder")
     existing = out

@@ -73,11 +73,11 @@ def main() -> int:
             train = args.runs / "train" / task / "cem" / f"s{seed}"
             ev = args.runs / "eval" / task / "cem" / f"s{seed}"
             done_train, done_eval = (train / "complete.json").exists(), (ev / "complete.json").exists()
-            kept = args.out / "runs" / task / f"s{seed}"
-            if not done_train and (kept / "curve.csv").exists():  # committed by an earlier machine's summary
-                train, done_train = kept, True
-                if not done_eval and (kept / "results.json").exists():
-                    ev, done_eval = kept, True
+            target = args.out / "runs" / task / f"s{seed}"  # where this run's small outputs are committed
+            if not done_train and (target / "curve.csv").exists():  # committed by an earlier machine's summary
+                train, done_train = target, True
+                if not done_eval and (target / "results.json").exists():
+                    ev, done_eval = target, True
             attempt = json.loads((train / "attempt.json").read_text()) if (train / "attempt.json").exists() else {}
             entry = {"task": task, "seed": seed, "trained": done_train, "evaluated": done_eval}
             if (train / "curve.csv").exists():
@@ -88,7 +88,6 @@ def main() -> int:
             status.append(entry)
             if not done_train:
                 continue
-            target = args.out / "runs" / task / f"s{seed}"
             target.mkdir(parents=True, exist_ok=True)
             for name in ("curve.csv", "attempt.json"):  # attempt.json: the sweep's record (wall time, load)
                 if (train / name).exists() and train != target:
