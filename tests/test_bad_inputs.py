@@ -146,6 +146,8 @@ CASES: list[Case] = [
     case("train_agent", f"--task cartpole-swingupp --out {{new}} {AGENT}", 2, "unknown task 'cartpole-swingupp'"),
     case("train_agent", f"--task cartpole-swingup --optimizer cme --out {{new}} {AGENT}", 2,
          "--optimizer: unknown optimizer 'cme'; choose from: random, cem"),
+    case("train_agent", f"--task cartpole-swingup --population 10 --elites 20 --out {{new}} {AGENT}", 2,
+         "cem: elites (20) must not exceed population (10)"),
     case("train_agent", "--task cartpole-swingup --env-steps 320 --batch 0 --out {new}", 2,
          "argument --batch: expected a positive integer, got 0"),
     case("train_agent", "--task cartpole-swingup --env-steps 0 --out {new}", 2,

@@ -157,23 +157,29 @@ def test_the_six_task_summary_ships_seed_0s_weights_and_names_the_grid_flags(who
     assert shipped.read_bytes() == before
 
 
-def test_horizon_overrides_the_presets_plans_and_stays_with_the_run(whole: Path, tmp_path: Path) -> None:
-    """--horizon H plans H decisions ahead instead of the preset's (tiny: 6), so the planned episodes differ
-    from the same run at the preset's horizon; the checkpoint keeps H, a resume with another is refused."""
+def test_the_planning_budget_overrides_the_presets_and_stays_with_the_run(whole: Path, tmp_path: Path) -> None:
+    """--horizon H --population N --elites K plan with that budget instead of the preset's (tiny: H=6, N=20,
+    K=4, I=2), so the planned episodes differ from the same run at the preset's; the checkpoint keeps the
+    budget, and a resume with another horizon or population is refused."""
     import torch
 
     out = tmp_path / "h3"
-    r = run_script("train_agent", *ARGS, "--env-steps", 800, "--horizon", 3, "--out", out)
+    r = run_script("train_agent", *ARGS, "--env-steps", 800, "--horizon", 3, "--population", 12, "--elites", 3,
+                   "--out", out)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert torch.load(out / "latest.pt", weights_only=False)["extra"]["horizon"] == 3
-    assert torch.load(whole / "latest.pt", weights_only=False)["extra"]["horizon"] == 6
+    extra = torch.load(out / "latest.pt", weights_only=False)["extra"]
+    assert extra["horizon"] == 3 and extra["plan_options"] == {"population": 12, "elites": 3, "iterations": 2}, extra
+    theirs_extra = torch.load(whole / "latest.pt", weights_only=False)["extra"]
+    assert theirs_extra["horizon"] == 6 and theirs_extra["plan_options"]["population"] == 20, theirs_extra
     seeded, planned = slice(0, 2), slice(2, None)  # 2 random seed episodes, then planning
     ours, theirs = curve(out), curve(whole)
     assert [x["train_return"] for x in ours[seeded]] == [x["train_return"] for x in theirs[seeded]]
     assert [x["train_return"] for x in ours[planned]] != [x["train_return"] for x in theirs[planned]]
-    err = one_line_error(run_script("train_agent", *ARGS, "--env-steps", 960, "--horizon", 4, "--out", out,
-                                    "--resume"), 2, "train_agent")  # fmt: skip
-    assert "--horizon 4 differs from the run" in err and "(3)" in err, err
-    again = run_script("train_agent", *ARGS, "--env-steps", 960, "--out", out, "--resume")
+    for flag, value, saved in (("--horizon", 4, 3), ("--population", 16, 12)):
+        err = one_line_error(run_script("train_agent", *ARGS, "--env-steps", 960, flag, value, "--out", out,
+                                        "--resume"), 2, "train_agent")  # fmt: skip
+        assert f"{flag} {value} differs from the run" in err and f"({saved})" in err, err
+    again = run_script("train_agent", *ARGS, "--env-steps", 960, "--population", 12, "--out", out, "--resume")
     assert again.returncode == 0, again.stderr[-2000:]
-    assert torch.load(out / "latest.pt", weights_only=False)["extra"]["horizon"] == 3
+    extra = torch.load(out / "latest.pt", weights_only=False)["extra"]
+    assert extra["horizon"] == 3 and extra["plan_options"]["population"] == 12, extra

@@ -29,6 +29,8 @@ from world_model.cli import ArgumentParser, RunError, StopFlag, UsageError, nonn
 from world_model.presets import PRESET_NAMES
 
 CURVE = "curve.csv"
+# The planning budget's flags besides --horizon (PlannerPreset's shared options), kept with the run.
+BUDGET_FLAGS = ("population", "elites", "iterations")
 COLUMNS = ("env_steps", "episodes", "train_return", "eval_return", "loss", "val_reward_mse_openloop", "wall_s")
 
 
@@ -47,6 +49,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--optimizer", default="cem", help="planner (default cem)")
     p.add_argument("--horizon", type=positive_int, default=None,
                    help="decisions the planner looks ahead (H; default the preset's)")
+    p.add_argument("--population", type=positive_int, default=None,
+                   help="candidates per iteration (N; default the preset's)")
+    p.add_argument("--elites", type=positive_int, default=None, help="candidates refit to (K; default the preset's)")
+    p.add_argument("--iterations", type=positive_int, default=None,
+                   help="optimizer iterations per decision (I; default the preset's)")
     p.add_argument("--noise", type=float, default=0.3, help="exploration noise std (default 0.3)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed (default 0)")
     p.add_argument("--threads", type=positive_int, default=None,
@@ -137,11 +144,16 @@ def main(argv: list[str] | None = None) -> int:
         raise UsageError("--device cuda: no CUDA device is available here; use --device cpu")
     device = torch.device(args.device)
     plan_preset = PRESETS[args.preset].planner
-    horizon = args.horizon or plan_preset.horizon  # a resumed run keeps its own (below)
-    try:  # before building the environment: a misspelled optimizer is refused at once
-        plan_options = options_for(args.optimizer, plan_preset)
+    horizon = args.horizon or plan_preset.horizon  # a resumed run keeps its own budget (below)
+    budget = {k: getattr(args, k) for k in BUDGET_FLAGS if getattr(args, k) is not None}
+    try:  # before building the environment: a misspelled optimizer or a budget it cannot take is refused at once
+        plan_options = options_for(args.optimizer, plan_preset, budget)
     except ValueError as e:
         raise UsageError(f"--optimizer: {e}") from None
+    try:
+        make_optimizer(args.optimizer, shape=(horizon, 1), **plan_options)
+    except (ValueError, TypeError) as e:
+        raise UsageError(str(e)) from None
     env = _cli.build_env(args.task, seed=args.seed, pixels=args.pixels, episode_steps=args.episode_steps)
     repeat, S, C = env.action_repeat, args.seed_episodes, args.updates_per_episode
     model_config, config = PRESETS[args.preset].model, PRESETS[args.preset].train
@@ -211,10 +223,13 @@ def main(argv: list[str] | None = None) -> int:
         if payload["extra"].get("preset") != args.preset:
             raise UsageError(f"--preset {args.preset} differs from the run in {out} "
                              f"({payload['extra'].get('preset')}); resume with the same preset")
-        # Runs from before --horizon existed planned with their preset's.
+        # Runs from before --horizon / --population / ... existed planned with their preset's budget.
         saved_horizon = int(payload["extra"].get("horizon", plan_preset.horizon))
+        saved_options = dict(payload["extra"].get("plan_options", options_for(args.optimizer, plan_preset)))
         _cli.refuse_changed("--horizon", args.horizon, saved_horizon, out)
-        horizon = saved_horizon
+        for k in BUDGET_FLAGS:
+            _cli.refuse_changed(f"--{k}", budget.get(k), saved_options.get(k), out)
+        horizon, plan_options = saved_horizon, saved_options
         try:
             run = resume_run(payload, ckpt, device,
                              lambda c: _cli.train_config_from_args(args, c, resumed_from=out))
@@ -244,7 +259,8 @@ def main(argv: list[str] | None = None) -> int:
         def save(s: int, skipped: int = 0) -> None:
             save_checkpoint(ckpt, model, model_config, spec, step=s, train_config=config, optimizer=adam,
                             rng=capture_rng({"train": generator}),
-                            extra={"preset": args.preset, "horizon": horizon, "seed": args.seed, "last": last})
+                            extra={"preset": args.preset, "horizon": horizon, "plan_options": plan_options,
+                                   "seed": args.seed, "last": last})
 
         def postfix() -> None:
             if not rows:
