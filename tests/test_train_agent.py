@@ -160,7 +160,7 @@ def test_the_six_task_summary_ships_seed_0s_weights_and_names_the_grid_flags(who
 def test_the_planning_budget_overrides_the_presets_and_stays_with_the_run(whole: Path, tmp_path: Path) -> None:
     """--horizon H --population N --elites K plan with that budget instead of the preset's (tiny: H=6, N=20,
     K=4, I=2), so the planned episodes differ from the same run at the preset's; the checkpoint keeps the
-    budget, and a resume with another horizon or population is refused."""
+    budget and the optimizer, and a resume with another horizon, population or optimizer is refused."""
     import torch
 
     out = tmp_path / "h3"
@@ -175,7 +175,7 @@ def test_the_planning_budget_overrides_the_presets_and_stays_with_the_run(whole:
     ours, theirs = curve(out), curve(whole)
     assert [x["train_return"] for x in ours[seeded]] == [x["train_return"] for x in theirs[seeded]]
     assert [x["train_return"] for x in ours[planned]] != [x["train_return"] for x in theirs[planned]]
-    for flag, value, saved in (("--horizon", 4, 3), ("--population", 16, 12)):
+    for flag, value, saved in (("--horizon", 4, 3), ("--population", 16, 12), ("--optimizer", "random", "cem")):
         err = one_line_error(run_script("train_agent", *ARGS, "--env-steps", 960, flag, value, "--out", out,
                                         "--resume"), 2, "train_agent")  # fmt: skip
         assert f"{flag} {value} differs from the run" in err and f"({saved})" in err, err
@@ -183,3 +183,33 @@ def test_the_planning_budget_overrides_the_presets_and_stays_with_the_run(whole:
     assert again.returncode == 0, again.stderr[-2000:]
     extra = torch.load(out / "latest.pt", weights_only=False)["extra"]
     assert extra["horizon"] == 3 and extra["plan_options"]["population"] == 12, extra
+    assert extra["optimizer"] == "cem", extra
+
+
+def test_a_trained_model_plans_with_its_loops_budget_unless_told_otherwise(tmp_path: Path) -> None:
+    """run_mpc on a train_agent run, or on its weights-only copy, defaults to the budget the loop planned with
+    (its horizon, population, elites) when the preset and optimizer are the run's; a flag or another preset wins."""
+    import json
+
+    from world_model.learned.checkpoint import export_weights
+
+    run = tmp_path / "run"
+    r = run_script("train_agent", *ARGS, "--env-steps", 480, "--horizon", 3, "--population", 12, "--elites", 3,
+                   "--out", run)
+    assert r.returncode == 0, r.stderr[-2000:]
+    shipped = export_weights(run, tmp_path / "shipped").parent
+
+    def settings(model: Path, name: str, *flags: object) -> dict:
+        res = run_script("run_mpc", "--model", model, "--episodes", 1, "--episode-steps", 48, "--rerun", "off",
+                         "--threads", 1, *flags, "--out", tmp_path / name)
+        assert res.returncode == 0, res.stderr[-2000:]
+        return json.loads((tmp_path / name / "results.json").read_text())["settings"]
+
+    for model, name in ((run, "run"), (shipped, "shipped")):
+        s = settings(model, f"{name}-own", "--preset", "tiny")
+        assert (s["budget"], s["horizon"], s["population"], s["elites"], s["iterations"]) == (
+            "the model's loop", 3, 12, 3, 2), s
+    s = settings(shipped, "flag", "--preset", "tiny", "--horizon", 5, "--population", 8)
+    assert (s["horizon"], s["population"], s["elites"]) == (5, 8, 3), s
+    s = settings(shipped, "other-preset", "--preset", "cpu")
+    assert (s["budget"], s["horizon"], s["population"]) == ("the preset", 12, 100), s

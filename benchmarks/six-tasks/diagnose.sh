@@ -7,7 +7,8 @@
 #
 # OUT/ROW/results.json per row (run_mpc.py), OUT/diagnosis.json, OUT/summary.json (both in one); rows already
 # done are skipped.
-#   value-on    the loop's own evaluation setting (CEM, N=100 K=10 I=4 H=12, the value head when there is one)
+#   value-on    the loop's own evaluation setting (CEM with the budget the model was trained with, e.g. the cpu
+#               preset's N=100 K=10 I=4 H=12; the value head when there is one)
 #   value-off   the imagined rewards alone (models with a value head only)
 #   h4          H=4: the value does the work beyond 4 decisions
 #   icem-400    iCEM at CEM's 400 evaluations per decision (135 + 108 + 86 + 69)

@@ -13,6 +13,7 @@ OUT/recording.rrd (``--rerun``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -91,8 +92,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
-def build_planner(args: argparse.Namespace, action_shape: tuple[int, ...], low: Any, high: Any) -> tuple[Any, dict]:
-    """The MPC controller the flags ask for, and every planner setting in force."""
+def build_planner(args: argparse.Namespace, action_shape: tuple[int, ...], low: Any, high: Any,
+                  trained: dict[str, Any] | None = None) -> tuple[Any, dict]:
+    """The MPC controller the flags ask for, and every planner setting in force.
+
+    ``trained`` is a learned model's checkpoint ``extra``: when it names the preset and optimizer asked for, the
+    budget the model was trained with (its horizon and population, elites, iterations) replaces the preset's as
+    the default, so a model plans as its loop did unless a flag says otherwise.
+    """
     from planner import OPTIMIZERS, make_optimizer
     from planner.mpc import MPC
     from planner.presets import options_for
@@ -101,7 +108,13 @@ def build_planner(args: argparse.Namespace, action_shape: tuple[int, ...], low: 
     if args.optimizer not in OPTIMIZERS:
         raise UsageError(f"--optimizer: unknown {args.optimizer!r}; choose from: {', '.join(OPTIMIZERS)}")
     preset = PRESETS[args.preset].planner
-    given = {k: getattr(args, k) for k in ("population", "elites", "iterations") if getattr(args, k) is not None}
+    shared = ("population", "elites", "iterations")
+    from_run = (trained is not None and trained.get("preset") == args.preset
+                and trained.get("optimizer", "cem") == args.optimizer)
+    if from_run:
+        budget = {k: int(v) for k, v in trained.get("plan_options", {}).items() if k in shared}
+        preset = dataclasses.replace(preset, horizon=int(trained.get("horizon", preset.horizon)), **budget)
+    given = {k: getattr(args, k) for k in shared if getattr(args, k) is not None}
     given.update(_cli.opt_overrides(args.opt, {k: f"--{k}" for k in ("population", "elites", "iterations", "horizon")}))
     try:
         options = options_for(args.optimizer, preset, given)
@@ -116,7 +129,8 @@ def build_planner(args: argparse.Namespace, action_shape: tuple[int, ...], low: 
     except (ValueError, TypeError) as e:
         raise UsageError(str(e)) from None
     mpc = MPC(opt, warm_start=warm, noise_std=args.noise, seed=args.seed)
-    settings = {"preset": args.preset, "horizon": horizon, "warm_start": warm, "noise": args.noise,
+    settings = {"preset": args.preset, "budget": "the model's loop" if from_run else "the preset", "horizon": horizon,
+                "warm_start": warm, "noise": args.noise,
                 "particles": args.particles, "iterations": opt.iterations, **opt.options}
     return mpc, settings
 
@@ -142,12 +156,13 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     if args.device == "cuda" and not torch.cuda.is_available():
         raise UsageError("--device cuda: no CUDA device is available here; use --device cpu")
-    model = spec = None
+    model = spec = trained = None
     if args.model != "sim":
-        from world_model.learned.checkpoint import CheckpointError, load_model
+        from world_model.learned.checkpoint import CheckpointError, load_model, read_checkpoint
 
         try:
             model, spec = load_model(args.model, expect_task=None, device=args.device)
+            trained = read_checkpoint(args.model).get("extra", {})
         except CheckpointError as e:
             raise _cli.checkpoint_error(e, args.model) from None
         if args.task is None:
@@ -161,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
             f"--model {args.model} was trained on {spec.task} with observations {list(spec.obs_shape)}, "
             f"but --task {env.task} gives {list(env.obs_shape)}"
         )
-    mpc, settings = build_planner(args, tuple(env.action_shape), env.action_low, env.action_high)
+    mpc, settings = build_planner(args, tuple(env.action_shape), env.action_low, env.action_high, trained)
     if model is not None and model.value_head is None and args.value is not None:
         raise UsageError(f"--value {args.value}: the model in {args.model} has no value head "
                          "(trained without --value on)")

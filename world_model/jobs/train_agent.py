@@ -46,7 +46,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--updates-per-episode", type=positive_int, default=100, help="model updates per episode (C)")
     p.add_argument("--eval-every", type=positive_int, default=5000, help="env steps between evaluations (E)")
     p.add_argument("--episode-steps", type=positive_int, default=1000, help="env steps per episode (default 1000)")
-    p.add_argument("--optimizer", default="cem", help="planner (default cem)")
+    p.add_argument("--optimizer", default=None, help="planner (default cem)")
     p.add_argument("--horizon", type=positive_int, default=None,
                    help="decisions the planner looks ahead (H; default the preset's)")
     p.add_argument("--population", type=positive_int, default=None,
@@ -144,7 +144,8 @@ def main(argv: list[str] | None = None) -> int:
         raise UsageError("--device cuda: no CUDA device is available here; use --device cpu")
     device = torch.device(args.device)
     plan_preset = PRESETS[args.preset].planner
-    horizon = args.horizon or plan_preset.horizon  # a resumed run keeps its own budget (below)
+    given_optimizer, args.optimizer = args.optimizer, args.optimizer or "cem"  # a resumed run keeps its own (below)
+    horizon = args.horizon or plan_preset.horizon  # and its own budget
     budget = {k: getattr(args, k) for k in BUDGET_FLAGS if getattr(args, k) is not None}
     try:  # before building the environment: a misspelled optimizer or a budget it cannot take is refused at once
         plan_options = options_for(args.optimizer, plan_preset, budget)
@@ -223,6 +224,8 @@ def main(argv: list[str] | None = None) -> int:
         if payload["extra"].get("preset") != args.preset:
             raise UsageError(f"--preset {args.preset} differs from the run in {out} "
                              f"({payload['extra'].get('preset')}); resume with the same preset")
+        args.optimizer = payload["extra"].get("optimizer", args.optimizer)  # runs before it was kept: the flag's
+        _cli.refuse_changed("--optimizer", given_optimizer, args.optimizer, out)
         # Runs from before --horizon / --population / ... existed planned with their preset's budget.
         saved_horizon = int(payload["extra"].get("horizon", plan_preset.horizon))
         saved_options = dict(payload["extra"].get("plan_options", options_for(args.optimizer, plan_preset)))
@@ -259,7 +262,8 @@ def main(argv: list[str] | None = None) -> int:
         def save(s: int, skipped: int = 0) -> None:
             save_checkpoint(ckpt, model, model_config, spec, step=s, train_config=config, optimizer=adam,
                             rng=capture_rng({"train": generator}),
-                            extra={"preset": args.preset, "horizon": horizon, "plan_options": plan_options,
+                            extra={"preset": args.preset, "optimizer": args.optimizer, "horizon": horizon,
+                                   "plan_options": plan_options,
                                    "seed": args.seed, "last": last})
 
         def postfix() -> None:

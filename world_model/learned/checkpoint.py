@@ -131,8 +131,9 @@ def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     return payload
 
 
-#: What a weights-only copy keeps from ``extra`` (the run's identity, not its resume state).
-_EXTRA_KEPT = ("preset", "seed")
+#: What a weights-only copy keeps from ``extra`` (the run's identity and the budget it planned with, not its
+#: resume state).
+_EXTRA_KEPT = ("preset", "seed", "optimizer", "horizon", "plan_options")
 
 
 def export_weights(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> Path:
