@@ -121,23 +121,30 @@ def test_the_online_loop_runs_in_process_and_continues_a_shorter_run_exactly(who
 
 def test_the_six_task_summary_ships_seed_0s_weights_and_names_the_grid_flags(whole: Path, tmp_path: Path) -> None:
     """benchmarks/six-tasks/summarize_six.py over a grid folder holding one finished run (made outside a sweep,
-    so without attempt.json): its curve is collected, its weights shipped (plannable by run-mpc), the flags
-    named, and the runs that are not there listed as remaining."""
+    so without attempt.json): its curve is collected, its weights shipped (plannable by run-mpc) where --models
+    says, the training and evaluation flags named, and the runs that are not there listed as remaining."""
     import json
 
     runs, out = tmp_path / "runs", tmp_path / "six"
     shutil.copytree(whole, runs / "train" / "cartpole-swingup" / "cem" / "s0")
     flags = ["--env-steps", "800", "--preset", "tiny", "--rerun", "off"]
     (runs / "train" / "sweep.json").write_text(json.dumps({"job": "train-agent", "flags": flags}))
+    eval_flags = ["--model", f"{runs}/train/{{task}}/cem/s{{seed}}", "--preset", "tiny", "--episodes", "10",
+                  "--horizon", "4", "--video", f"{runs}/eval/{{task}}/cem/s{{seed}}/video.gif"]
+    (runs / "eval").mkdir()
+    (runs / "eval" / "sweep.json").write_text(json.dumps({"job": "run-mpc", "flags": eval_flags}))
     tool = ROOT / "benchmarks" / "six-tasks" / "summarize_six.py"
-    r = subprocess.run([sys.executable, str(tool), "--runs", str(runs), "--out", str(out)], capture_output=True,
-                       text=True, timeout=300, cwd=ROOT)  # fmt: skip
+    models = tmp_path / "models"
+    r = subprocess.run([sys.executable, str(tool), "--runs", str(runs), "--out", str(out), "--models", str(models)],
+                       capture_output=True, text=True, timeout=300, cwd=ROOT)  # fmt: skip
     assert r.returncode == 0, r.stderr[-2000:]
-    shipped = out / "models" / "cartpole-swingup" / "latest.pt"
+    shipped = models / "cartpole-swingup" / "latest.pt"
+    assert not (out / "models").exists()
     assert 0 < shipped.stat().st_size < (whole / "latest.pt").stat().st_size, "weights only, no optimizer state"
     assert (out / "runs" / "cartpole-swingup" / "s0" / "curve.csv").read_bytes() == (whole / "curve.csv").read_bytes()
     readme = (out / "README.md").read_text()
     assert "train_agent.py --env-steps 800 --preset tiny --rerun off" in readme, readme
+    assert "`run_mpc.py --preset tiny --episodes 10 --horizon 4` on its final model" in readme, readme
     assert "| walker-walk | 2 | remaining (0) |" in readme, readme
     summary = json.loads((out / "summary.json").read_text())
     row = next(x for x in summary["rows"] if x["task"] == "cartpole-swingup")
@@ -148,11 +155,12 @@ def test_the_six_task_summary_ships_seed_0s_weights_and_names_the_grid_flags(who
     # A new machine's RUNS lacks the run: the summary still counts it from OUT's committed outputs and keeps the
     # grid's flags, and the shipped weights stay as they are.
     before = shipped.read_bytes()
-    r = subprocess.run([sys.executable, str(tool), "--runs", str(tmp_path / "new-runs"), "--out", str(out)],
-                       capture_output=True, text=True, timeout=300, cwd=ROOT)  # fmt: skip
+    r = subprocess.run([sys.executable, str(tool), "--runs", str(tmp_path / "new-runs"), "--out", str(out),
+                        "--models", str(models)], capture_output=True, text=True, timeout=300, cwd=ROOT)  # fmt: skip
     assert r.returncode == 0, r.stderr[-2000:]
     again = json.loads((out / "summary.json").read_text())
     assert again["rows"] == summary["rows"] and again["train_flags"] == flags, again
+    assert again["eval_flags"] == eval_flags, again
     assert "| cartpole-swingup | 0 | done (800) |" in (out / "README.md").read_text()
     assert shipped.read_bytes() == before
 

@@ -8,7 +8,8 @@
 #                                                          TRAIN_FLAGS="--value on" adds train-agent flags
 #                                                          for every task: a grid keeps the flags it began with;
 #                                                          PLAN_FLAGS="--horizon 4" goes to the loop and to the
-#                                                          final evaluation alike)
+#                                                          final evaluation alike; SUMMARY=DIR writes the
+#                                                          summary there instead of this folder)
 #
 # Every step is idempotent: run it again after a kill and the grid continues (finished runs skipped,
 # unfinished train-agent runs resumed bit for bit).
@@ -35,4 +36,4 @@ for task in $TASKS; do
       -- --model "$RUNS/train/{task}/cem/s{seed}" --preset cpu --episodes 10 --rerun off "${PLAN_FLAGS[@]}" \
       --video "$RUNS/eval/{task}/cem/s{seed}/video.gif" || true
 done
-python "$HERE/summarize_six.py" --runs "$RUNS" --out "$HERE"
+python "$HERE/summarize_six.py" --runs "$RUNS" --out "${SUMMARY:-$HERE}"

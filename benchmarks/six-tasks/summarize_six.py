@@ -1,13 +1,13 @@
 """Collect issue 18's grid into benchmarks/six-tasks/: curves, results, videos, shipped weights, table, figure.
 
-    python benchmarks/six-tasks/summarize_six.py --runs RUNS --out benchmarks/six-tasks
+    python benchmarks/six-tasks/summarize_six.py --runs RUNS --out benchmarks/six-tasks [--models DIR] [--title T]
 
 RUNS is the folder ``run.sh`` filled: ``RUNS/train/TASK/cem/sSEED`` (the online loop, sweep layout) and
 ``RUNS/eval/TASK/cem/sSEED`` (run-mpc on the final model, 10 episodes, with ``video.gif``). Writes, under OUT:
 
     runs/TASK/sSEED/curve.csv, results.json, attempt.json   each finished run's small outputs
     videos/TASK.gif                                         seed 0's evaluation video
-    models/TASK/latest.pt                                   seed 0's final model, weights only
+    models/TASK/latest.pt                                   seed 0's final model, weights only (--models: elsewhere)
     summary.json, summary.md, curves.png                    the table and the six-panel figure
     README.md                                               which runs are done and which remain
 
@@ -55,15 +55,22 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--runs", type=Path, required=True, help="the folder run.sh filled")
     p.add_argument("--out", type=Path, required=True, help="where the summary goes (benchmarks/six-tasks)")
+    p.add_argument("--models", type=Path, default=None, help="where seed 0's weights go (default OUT/models)")
+    p.add_argument("--title", default="the six PlaNet tasks with the learned model", help="the README's heading")
     args = p.parse_args()
+    models = args.models or args.out / "models"
     from data import atomic
     from world_model.learned.checkpoint import export_weights
     from world_model.sweep import SWEEP_FILE
 
-    sweep_file = args.runs / "train" / SWEEP_FILE
-    earlier = args.out / "summary.json"  # a new RUNS (a new machine) has no sweep.json until its sweep starts
-    flags = (json.loads(sweep_file.read_text()).get("flags", []) if sweep_file.exists() else
-             json.loads(earlier.read_text()).get("train_flags", []) if earlier.exists() else [])  # fmt: skip
+    earlier_file = args.out / "summary.json"  # a new RUNS (a new machine) has no sweep.json until its sweep starts
+    earlier = json.loads(earlier_file.read_text()) if earlier_file.exists() else {}
+
+    def grid_flags(job: str, key: str) -> list[str]:
+        sweep_file = args.runs / job / SWEEP_FILE
+        return json.loads(sweep_file.read_text()).get("flags", []) if sweep_file.exists() else earlier.get(key, [])
+
+    flags, eval_flags = grid_flags("train", "train_flags"), grid_flags("eval", "eval_flags")
 
     rows, status = [], []
     curves: dict[str, list[list[tuple[int, float]]]] = {}
@@ -96,7 +103,7 @@ def main() -> int:
             points.append(pts)
             evals_100k.append(pts[-1][1])
             if seed == 0 and train != target:  # a committed run's weights are already shipped
-                export_weights(train, args.out / "models" / task)
+                export_weights(train, models / task)
             if done_eval:
                 if ev != target:
                     atomic.write_bytes(target / "results.json", (ev / "results.json").read_bytes())
@@ -115,7 +122,7 @@ def main() -> int:
     complete = [r for r in rows if r["seeds_evaluated"] == len(SEEDS)]
     six_mean = sum(r["final"] for r in complete) / len(complete) if len(complete) == len(TASKS) else None
     summary = {"rows": rows, "six_task_mean_final": six_mean, "mean_target": MEAN_TARGET, "train_flags": flags,
-               "runs": status}
+               "eval_flags": eval_flags, "runs": status}
     args.out.mkdir(parents=True, exist_ok=True)
     atomic.write_text(args.out / "summary.json", json.dumps(summary, indent=2) + "\n")
 
@@ -139,11 +146,14 @@ def main() -> int:
     shown = [t for t in TASKS if (args.out / "videos" / f"{t}.gif").exists()]
     videos = ["Videos (seed 0's model, the first of its 10 evaluation episodes): "
               + " · ".join(f"[{t}](videos/{t}.gif)" for t in shown), ""] if shown else []  # fmt: skip
-    readme = ["# Issue 18: the six PlaNet tasks with the learned model", "",
+    shown_eval = [f for i, f in enumerate(eval_flags)  # the run's own paths are not part of the command
+                  if f not in ("--model", "--video") and (i == 0 or eval_flags[i - 1] not in ("--model", "--video"))]
+    readme = [f"# Issue 18: {args.title}", "",
               "Made by `bash benchmarks/six-tasks/run.sh RUNS` (its last step, `summarize_six.py`, writes this "
               "folder). Targets: DreamerV3-proprio's 100k-step scores.", "",
               f"Every run: `train_agent.py {' '.join(flags)}` (the grid's flags, `RUNS/train/sweep.json`), then "
-              "`run_mpc.py --preset cpu --episodes 10` on its final model.", "", *lines, "", *videos, "## Runs", "",
+              f"`run_mpc.py {' '.join(shown_eval) or '--preset cpu --episodes 10'}` on its final model "
+              "(the grid's evaluation flags, `RUNS/eval/sweep.json`).", "", *lines, "", *videos, "## Runs", "",
               *state, ""]  # fmt: skip
     atomic.write_text(args.out / "README.md", "\n".join(readme))
     plot(args.out / "curves.png", curves)
