@@ -29,7 +29,8 @@ class PlannerPreset:
     """Shift the last plan one step as the next decision's start (else start afresh, as PlaNet does)."""
 
 
-_SHARED = ("population", "elites", "iterations")
+#: The budget options every population-based optimizer shares (flags of the same names set them).
+SHARED_OPTIONS = ("population", "elites", "iterations")
 
 
 def options_for(optimizer: str, preset: PlannerPreset, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -49,7 +50,7 @@ def options_for(optimizer: str, preset: PlannerPreset, overrides: dict[str, Any]
             f"optimizer {optimizer!r} does not use {', '.join('--' + k for k in unused)}; "
             f"it accepts: {', '.join(sorted(accepted)) or 'none'}"
         )
-    options = {k: v for k, v in asdict(preset).items() if k in accepted and k in _SHARED}
+    options = {k: v for k, v in asdict(preset).items() if k in accepted and k in SHARED_OPTIONS}
     options.update(overrides)
     # A preset's elite count must still fit a smaller population the user chose.
     if "elites" in options and "elites" not in overrides and "population" in options:

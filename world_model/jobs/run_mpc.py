@@ -102,20 +102,19 @@ def build_planner(args: argparse.Namespace, action_shape: tuple[int, ...], low: 
     """
     from planner import OPTIMIZERS, make_optimizer
     from planner.mpc import MPC
-    from planner.presets import options_for
+    from planner.presets import SHARED_OPTIONS, options_for
     from world_model.presets import PRESETS
 
     if args.optimizer not in OPTIMIZERS:
         raise UsageError(f"--optimizer: unknown {args.optimizer!r}; choose from: {', '.join(OPTIMIZERS)}")
     preset = PRESETS[args.preset].planner
-    shared = ("population", "elites", "iterations")
     from_run = (trained is not None and trained.get("preset") == args.preset
                 and trained.get("optimizer", "cem") == args.optimizer)
     if from_run:
-        budget = {k: int(v) for k, v in trained.get("plan_options", {}).items() if k in shared}
+        budget = {k: int(v) for k, v in trained.get("plan_options", {}).items() if k in SHARED_OPTIONS}
         preset = dataclasses.replace(preset, horizon=int(trained.get("horizon", preset.horizon)), **budget)
-    given = {k: getattr(args, k) for k in shared if getattr(args, k) is not None}
-    given.update(_cli.opt_overrides(args.opt, {k: f"--{k}" for k in ("population", "elites", "iterations", "horizon")}))
+    given = {k: getattr(args, k) for k in SHARED_OPTIONS if getattr(args, k) is not None}
+    given.update(_cli.opt_overrides(args.opt, {k: f"--{k}" for k in (*SHARED_OPTIONS, "horizon")}))
     try:
         options = options_for(args.optimizer, preset, given)
     except ValueError as e:
@@ -158,11 +157,10 @@ def main(argv: list[str] | None = None) -> int:
         raise UsageError("--device cuda: no CUDA device is available here; use --device cpu")
     model = spec = trained = None
     if args.model != "sim":
-        from world_model.learned.checkpoint import CheckpointError, load_model, read_checkpoint
+        from world_model.learned.checkpoint import CheckpointError, load_run
 
         try:
-            model, spec = load_model(args.model, expect_task=None, device=args.device)
-            trained = read_checkpoint(args.model).get("extra", {})
+            model, spec, trained = load_run(args.model, expect_task=None, device=args.device)
         except CheckpointError as e:
             raise _cli.checkpoint_error(e, args.model) from None
         if args.task is None:

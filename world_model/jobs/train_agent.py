@@ -29,8 +29,6 @@ from world_model.cli import ArgumentParser, RunError, StopFlag, UsageError, nonn
 from world_model.presets import PRESET_NAMES
 
 CURVE = "curve.csv"
-# The planning budget's flags besides --horizon (PlannerPreset's shared options), kept with the run.
-BUDGET_FLAGS = ("population", "elites", "iterations")
 COLUMNS = ("env_steps", "episodes", "train_return", "eval_return", "loss", "val_reward_mse_openloop", "wall_s")
 
 
@@ -120,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     from data.store import DatasetError, DatasetMeta, EpisodeStore, MetaMismatchError
     from planner import make_optimizer
     from planner.mpc import MPC
-    from planner.presets import options_for
+    from planner.presets import SHARED_OPTIONS, options_for
     from world_model.agents.agent import LatentAgent
     from world_model.learned.checkpoint import (
         CheckpointError,
@@ -146,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     plan_preset = PRESETS[args.preset].planner
     given_optimizer, args.optimizer = args.optimizer, args.optimizer or "cem"  # a resumed run keeps its own (below)
     horizon = args.horizon or plan_preset.horizon  # and its own budget
-    budget = {k: getattr(args, k) for k in BUDGET_FLAGS if getattr(args, k) is not None}
+    budget = {k: getattr(args, k) for k in SHARED_OPTIONS if getattr(args, k) is not None}
     try:  # before building the environment: a misspelled optimizer or a budget it cannot take is refused at once
         plan_options = options_for(args.optimizer, plan_preset, budget)
     except ValueError as e:
@@ -230,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
         saved_horizon = int(payload["extra"].get("horizon", plan_preset.horizon))
         saved_options = dict(payload["extra"].get("plan_options", options_for(args.optimizer, plan_preset)))
         _cli.refuse_changed("--horizon", args.horizon, saved_horizon, out)
-        for k in BUDGET_FLAGS:
+        for k in SHARED_OPTIONS:
             _cli.refuse_changed(f"--{k}", budget.get(k), saved_options.get(k), out)
         horizon, plan_options = saved_horizon, saved_options
         try:

@@ -182,6 +182,22 @@ def check_spec(spec: TaskSpec, file: Path | str, expect_task: str | None, expect
         )
 
 
+def load_run(
+    path: str | os.PathLike[str],
+    expect_task: str | None = None,
+    expect_obs_shape: tuple[int, ...] | None = None,
+    device: str | torch.device = "cpu",
+) -> tuple[RSSM, TaskSpec, dict[str, Any]]:
+    """``load_model``'s model and spec, and the checkpoint's ``extra`` (the run's preset, seed and planning
+    budget), from one read of the file."""
+    file = checkpoint_path(path)
+    payload = read_checkpoint(file)
+    spec = spec_of(payload, file)
+    check_spec(spec, file, expect_task, expect_obs_shape)
+    model, _, spec = build_model(payload, file)
+    return model.to(device).eval(), spec, dict(payload.get("extra") or {})
+
+
 def load_model(
     path: str | os.PathLike[str],
     expect_task: str | None = None,
@@ -193,9 +209,5 @@ def load_model(
     Raises:
         CheckpointError: missing/corrupt file, or a task / observation shape other than expected.
     """
-    file = checkpoint_path(path)
-    payload = read_checkpoint(file)
-    spec = spec_of(payload, file)
-    check_spec(spec, file, expect_task, expect_obs_shape)
-    model, _, spec = build_model(payload, file)
-    return model.to(device).eval(), spec
+    model, spec, _ = load_run(path, expect_task, expect_obs_shape, device)
+    return model, spec
