@@ -39,6 +39,8 @@ ACTION_REPEAT: dict[str, int] = {
     "walker": 2,
 }
 DEFAULT_ACTION_REPEAT = 2
+#: PlaNet's six benchmark tasks, in its tables' order (the six-task grid and the tests over it use this).
+PLANET_TASKS = ("cartpole-swingup", "reacher-easy", "cheetah-run", "finger-spin", "ball_in_cup-catch", "walker-walk")
 ALIASES: dict[str, str] = {"cup": "ball_in_cup"}
 DEFAULT_EPISODE_STEPS = 1000
 # Dreamer/PlaNet render quadruped from camera 2 (camera 0 loses the body); every other domain from 0.

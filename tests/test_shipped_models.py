@@ -9,13 +9,12 @@ from pathlib import Path
 import pytest
 from conftest import ROOT, run_script
 
-from data.envs import default_action_repeat
+from data.envs import PLANET_TASKS, default_action_repeat
 
 MODELS = ROOT / "benchmarks" / "six-tasks" / "models"
-TASKS = ("cartpole-swingup", "reacher-easy", "cheetah-run", "finger-spin", "ball_in_cup-catch", "walker-walk")
 
 
-@pytest.mark.parametrize("task", TASKS)
+@pytest.mark.parametrize("task", PLANET_TASKS)
 def test_a_shipped_model_loads_and_plans_one_decision(task: str, tmp_path: Path) -> None:
     folder = MODELS / task
     if not (folder / "latest.pt").exists():

@@ -6,12 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from data.envs import make_env
+from data.envs import PLANET_TASKS, make_env
 from planner.protocols import RolloutEvaluator
 from world_model.sim.rewards import StateBatch, batch_reward, body_frames
 from world_model.sim.simulator import SimulatorEvaluator
-
-SIX = ["cartpole-swingup", "reacher-easy", "cheetah-run", "finger-spin", "ball_in_cup-catch", "walker-walk"]
 
 
 def _env(name: str, seed: int = 0, warmup: int = 3, **kw):
@@ -80,7 +78,7 @@ def _random_states(env, count: int, rng: np.random.Generator) -> tuple[np.ndarra
     return qpos, qvel, ctrl
 
 
-@pytest.mark.parametrize("name", SIX)
+@pytest.mark.parametrize("name", PLANET_TASKS)
 def test_vectorized_reward_equals_task_get_reward(name: str) -> None:
     env = _env(name, seed=1)
     physics, task = env.physics, env.dm_env.task
@@ -105,7 +103,7 @@ def test_vectorized_reward_equals_task_get_reward(name: str) -> None:
     np.testing.assert_allclose(frames[1], np.array(xmat), atol=1e-12)
 
 
-@pytest.mark.parametrize("name", SIX)
+@pytest.mark.parametrize("name", PLANET_TASKS)
 def test_vectorized_and_python_evaluators_agree(name: str) -> None:
     env = _env(name, seed=3)
     a = env.action_shape[0]

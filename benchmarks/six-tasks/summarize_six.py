@@ -23,7 +23,8 @@ import json
 import math
 from pathlib import Path
 
-TASKS = ("cartpole-swingup", "reacher-easy", "cheetah-run", "finger-spin", "ball_in_cup-catch", "walker-walk")
+from data.envs import PLANET_TASKS
+
 SEEDS = (0, 1, 2)
 #: DreamerV3 with proprio inputs at 100k env steps (REFERENCE.md): the targets.
 DREAMERV3 = {"cartpole-swingup": 528, "reacher-easy": 693, "cheetah-run": 283, "finger-spin": 766,
@@ -74,7 +75,7 @@ def main() -> int:
 
     rows, status = [], []
     curves: dict[str, list[list[tuple[int, float]]]] = {}
-    for task in TASKS:
+    for task in PLANET_TASKS:
         evals_100k, finals, points = [], [], []
         for seed in SEEDS:
             train = args.runs / "train" / task / "cem" / f"s{seed}"
@@ -120,7 +121,7 @@ def main() -> int:
                      "meets": None if e_m is None or f_m is None or len(finals) < len(SEEDS) else
                      bool(e_m >= DREAMERV3[task] and f_m >= DREAMERV3[task])})  # fmt: skip
     complete = [r for r in rows if r["seeds_evaluated"] == len(SEEDS)]
-    six_mean = sum(r["final"] for r in complete) / len(complete) if len(complete) == len(TASKS) else None
+    six_mean = sum(r["final"] for r in complete) / len(complete) if len(complete) == len(PLANET_TASKS) else None
     summary = {"rows": rows, "six_task_mean_final": six_mean, "mean_target": MEAN_TARGET, "train_flags": flags,
                "eval_flags": eval_flags, "runs": status}
     args.out.mkdir(parents=True, exist_ok=True)
@@ -143,7 +144,7 @@ def main() -> int:
         state.append(f"| {e['task']} | {e['seed']} | {'done' if e['trained'] else 'remaining'} "
                      f"({e.get('env_steps', 0)}) | {'done' if e['evaluated'] else 'remaining'} | "
                      f"{e.get('wall_s') or '—'} | {load} |")
-    shown = [t for t in TASKS if (args.out / "videos" / f"{t}.gif").exists()]
+    shown = [t for t in PLANET_TASKS if (args.out / "videos" / f"{t}.gif").exists()]
     videos = ["Videos (seed 0's model, the first of its 10 evaluation episodes): "
               + " · ".join(f"[{t}](videos/{t}.gif)" for t in shown), ""] if shown else []  # fmt: skip
     shown_eval = [f for i, f in enumerate(eval_flags)  # the run's own paths are not part of the command
@@ -168,7 +169,7 @@ def plot(path: Path, curves: dict[str, list[list[tuple[int, float]]]]) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(2, 3, figsize=(12, 6.5), dpi=100, sharex=True)
-    for ax, task in zip(axes.flat, TASKS, strict=True):
+    for ax, task in zip(axes.flat, PLANET_TASKS, strict=True):
         runs = curves.get(task, [])
         if runs:
             steps = sorted(set.intersection(*(set(s for s, _ in pts) for pts in runs)))
