@@ -15,6 +15,7 @@ import math
 import os
 import sys
 import tempfile
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -292,6 +293,18 @@ def check_out(out: Path | None, flag: str = "--out", given: Path | None = None) 
         raise UsageError(f"{named} is not writable (Not a directory: {existing} is a file)")
     if not os.access(existing, os.W_OK):
         raise UsageError(f"{named} is not writable (Permission denied on {existing})")
+
+
+def check_planning_args(args: argparse.Namespace, kind: str) -> Path:
+    """run-mpc's and policy-search's first checks, before torch is imported: ``--model`` ('sim' or an existing
+    folder), ``--out`` and ``--task``. Returns OUT, by default ``runs/KIND-TASK-OPTIMIZER-TIME``."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    out = args.out or Path("runs") / f"{kind}-{args.task or 'model'}-{args.optimizer}-{stamp}"
+    if args.model != "sim" and not Path(args.model).exists():
+        raise UsageError(f"--model {args.model}: no such folder; give 'sim' or a train-model OUT folder")
+    check_out(out)
+    check_task(args.task)
+    return out
 
 
 def check_task(task: str | None) -> None:

@@ -209,11 +209,7 @@ def build_search(args: argparse.Namespace) -> Search:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    out = args.out or Path("runs") / f"policy-{args.task or 'model'}-{args.optimizer}-{time.strftime('%Y%m%d-%H%M%S')}"
-    if args.model != "sim" and not Path(args.model).exists():
-        raise UsageError(f"--model {args.model}: no such folder; give 'sim' or a train-model OUT folder")
-    _cli.check_out(out)
-    _cli.check_task(args.task)
+    out = _cli.check_planning_args(args, "policy")
 
     import numpy as np
     import torch

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import time
 from pathlib import Path
 from typing import Any
 
@@ -136,11 +135,7 @@ def build_planner(args: argparse.Namespace, action_shape: tuple[int, ...], low: 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    out = args.out or Path("runs") / f"mpc-{args.task or 'model'}-{args.optimizer}-{time.strftime('%Y%m%d-%H%M%S')}"
-    if args.model != "sim" and not Path(args.model).exists():
-        raise UsageError(f"--model {args.model}: no such folder; give 'sim' or a train-model OUT folder")
-    _cli.check_out(out)
-    _cli.check_task(args.task)
+    out = _cli.check_planning_args(args, "mpc")
     if args.video is not None:
         if args.video.suffix.lower() != ".gif":
             raise UsageError(f"--video {args.video}: expected a .gif path (animated GIF is the format written)")
