@@ -1,15 +1,17 @@
 #!/usr/bin/env bash
 # Issue 18: the learned model on the six PlaNet tasks. The online loop (cpu preset, PlaNet's action repeats,
 # 1000-step episodes) to 100k env steps for each seed, two runs at a time on Ray; then each final model's
-# 10 fresh episodes with run-mpc (same preset) and a video of the first; then the summary into
-# benchmarks/six-tasks/ (curves, results, table, figure, the shipped weights of seed 0).
+# 10 fresh episodes with run-mpc (same preset) and a video of the first; then the summary (curves, results,
+# table, figure, seed 0's weights) into SUMMARY, by default RUNS/summary, so that a new grid never
+# overwrites a committed attempt: SUMMARY=benchmarks/six-tasks/attempt-N writes the committed copy.
 #
 #   bash benchmarks/six-tasks/run.sh RUNS [WORKERS]        (TASKS="..." SEEDS="..." to run a part;
 #                                                          TRAIN_FLAGS="--value on" adds train-agent flags
 #                                                          for every task: a grid keeps the flags it began with;
 #                                                          PLAN_FLAGS="--horizon 4" goes to the loop and to the
 #                                                          final evaluation alike; SUMMARY=DIR writes the
-#                                                          summary there instead of this folder)
+#                                                          summary there instead of RUNS/summary; MODELS=DIR
+#                                                          puts seed 0's weights there instead of SUMMARY/models)
 #
 # Every step is idempotent: run it again after a kill and the grid continues (finished runs skipped,
 # unfinished train-agent runs resumed bit for bit).
@@ -36,4 +38,4 @@ for task in $TASKS; do
       -- --model "$RUNS/train/{task}/cem/s{seed}" --preset cpu --episodes 10 --rerun off "${PLAN_FLAGS[@]}" \
       --video "$RUNS/eval/{task}/cem/s{seed}/video.gif" || true
 done
-python "$HERE/summarize_six.py" --runs "$RUNS" --out "${SUMMARY:-$HERE}"
+python "$HERE/summarize_six.py" --runs "$RUNS" --out "${SUMMARY:-$RUNS/summary}" ${MODELS:+--models "$MODELS"}

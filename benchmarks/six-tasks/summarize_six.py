@@ -1,6 +1,7 @@
-"""Collect issue 18's grid into benchmarks/six-tasks/: curves, results, videos, shipped weights, table, figure.
+"""Collect one attempt at issue 18's grid (benchmarks/six-tasks/attempt-N/): curves, results, videos, weights, figure.
 
-    python benchmarks/six-tasks/summarize_six.py --runs RUNS --out benchmarks/six-tasks [--models DIR] [--title T]
+    python benchmarks/six-tasks/summarize_six.py --runs RUNS --out benchmarks/six-tasks/attempt-N [--models DIR] \\
+        [--title T]
 
 RUNS is the folder ``run.sh`` filled: ``RUNS/train/TASK/cem/sSEED`` (the online loop, sweep layout) and
 ``RUNS/eval/TASK/cem/sSEED`` (run-mpc on the final model, 10 episodes, with ``video.gif``). Writes, under OUT:
@@ -55,7 +56,7 @@ def read_curve(path: Path) -> list[dict[str, str]]:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--runs", type=Path, required=True, help="the folder run.sh filled")
-    p.add_argument("--out", type=Path, required=True, help="where the summary goes (benchmarks/six-tasks)")
+    p.add_argument("--out", type=Path, required=True, help="where the summary goes (benchmarks/six-tasks/attempt-N)")
     p.add_argument("--models", type=Path, default=None, help="where seed 0's weights go (default OUT/models)")
     p.add_argument("--title", default="the six PlaNet tasks with the learned model", help="the README's heading")
     args = p.parse_args()
