@@ -187,11 +187,14 @@ TRAIN_FLAGS: tuple[tuple[str, Callable[[str], Any], str], ...] = (
     ("free_nats_mode", free_nats_mode, "step: clamp each time step's KL (PlaNet's); mean: clamp the batch's mean KL "
      "(Dreamer v1/v2's)"),
     ("kl_balance", unit_float, "share of the KL gradient that trains the prior (0.5: PlaNet's plain KL)"),
+    ("value_expectile", fraction, "the value head's expectile tau (0.5: the data's mean return; above 0.5: the "
+     "return of the data's better behaviour)"),
 )
 
 
 def add_train_config_args(p: argparse.ArgumentParser) -> None:
-    """``--batch --length --free-nats --free-nats-mode --kl-balance``: override the preset's TrainConfig fields;
+    """``--batch --length --free-nats --free-nats-mode --kl-balance --value-expectile``: override the preset's
+    TrainConfig fields;
     ``--value on|off``: its RSSMConfig's value head (``model_config_from_args``)."""
     g = p.add_argument_group("training (default: the preset's)")
     for name, kind, text in TRAIN_FLAGS:
@@ -213,12 +216,27 @@ def model_config_from_args(args: argparse.Namespace, config: Any, resumed_from: 
         for flag, given, saved in (("--value", value, config.value), ("--actor", actor, config.actor)):
             if given is not None:
                 refuse_changed(flag, given, "on" if saved else "off", resumed_from)
+        check_value_expectile(args, config)
         return config
     if value is not None:
         config = dataclasses.replace(config, value=value == "on")
     if actor is not None:
         config = dataclasses.replace(config, actor=actor == "on", value=config.value or actor == "on")
+    check_value_expectile(args, config)
     return config
+
+
+def check_value_expectile(args: argparse.Namespace, config: Any) -> None:
+    """``--value-expectile`` shapes the data's value: refused without a value head or with an actor head (whose
+    value learns the actor's imagined return)."""
+    tau = getattr(args, "value_expectile", None)
+    if tau is None or tau == 0.5:
+        return
+    if not config.value:
+        raise UsageError(f"--value-expectile {tau} needs the value head: add --value on")
+    if config.actor:
+        raise UsageError(f"--value-expectile {tau}: the actor head's value learns the actor's return; "
+                         "drop --actor on or --value-expectile")
 
 
 def train_config_from_args(args: argparse.Namespace, config: Any, resumed_from: Path | None = None) -> Any:

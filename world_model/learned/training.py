@@ -59,6 +59,11 @@ class TrainConfig:
     """λ of its TD(λ) targets: 1 is the sequence's discounted reward sum bootstrapped at its end, 0 one-step TD."""
     value_scale: float = 1.0
     """Weight of the value term."""
+    value_expectile: float = 0.5
+    """τ of the value's regression to its targets: the loss weighs errors |τ − 1(target < V)| · (target − V)², so
+    0.5 is the plain squared error (the mean return of the data's policy) and τ > 0.5 an upper expectile (IQL,
+    Kostrikov et al. 2021): the return of the better behaviour the data holds, nearer the planner's own than the
+    noisy policy's that collected it. Applies to the data's value (models without an actor head)."""
     actor_horizon: int = 15
     """Decisions the actor imagines from each filtered state (models with ``RSSMConfig.actor``; Dreamer's 15)."""
     actor_lr: float = 8e-5
@@ -193,11 +198,23 @@ def lambda_returns(reward: Tensor, value: Tensor, discount: float, lam: float) -
 
 def value_loss(model: RSSM, states: LatentState, reward: Tensor, config: TrainConfig) -> Tensor:
     """0.5 · squared error of V(s_t) against its TD(λ) targets (no gradient through the targets), over the
-    (detached) filtered states ``[B, L]`` of a training batch: the value of the policy that collected the data."""
+    (detached) filtered states ``[B, L]`` of a training batch: the value of the policy that collected the data;
+    with ``value_expectile`` τ ≠ 0.5, the τ-expectile loss instead (``expectile_loss``)."""
     v = model.value(states)
     with torch.no_grad():
         target = lambda_returns(reward, v.detach(), config.value_discount, config.value_lambda)
-    return 0.5 * (v[:, :-1] - target).pow(2).mean()
+    if config.value_expectile == 0.5:  # kept as written: 0.5-expectile runs stay bit for bit the same
+        return 0.5 * (v[:, :-1] - target).pow(2).mean()
+    return expectile_loss(target - v[:, :-1], config.value_expectile)
+
+
+def expectile_loss(error: Tensor, tau: float) -> Tensor:
+    """Mean of |τ − 1(error < 0)| · error² (``error`` = target − prediction): the τ-expectile's regression loss;
+    τ = 0.5 is half the squared error."""
+    if not 0.0 < tau < 1.0:
+        raise ValueError(f"value_expectile must be in (0, 1), got {tau}")
+    weight = torch.where(error < 0, 1.0 - tau, tau)
+    return (weight * error.pow(2)).mean()
 
 
 def kl_term(posterior: Gaussian, prior: Gaussian, config: TrainConfig) -> Tensor:
