@@ -79,7 +79,7 @@ def test_the_flag_is_kept_with_the_run_and_refused_without_a_data_value(tiny_dat
     assert "--value-expectile 0.7 differs from the run" in one_line_error(changed, 2, "train_model")
     new = ["--data", tiny_dataset, "--preset", "tiny", "--rerun", "off", "--threads", "1", "--steps", 2]
     for flags, message in ((["--value-expectile", "0.8"], "--value-expectile 0.8 needs the value head"),
-                           (["--value-expectile", "0.8", "--actor", "on"], "the actor head's value"),
+                           (["--value-expectile", "0.8", "--actor", "on"], "the actor head's value learns the actor's"),
                            (["--value", "on", "--value-expectile", "1"], "expected a number in (0, 1), got 1")):
         r = run_script("train_model", *new, "--out", tmp_path / "x", *flags)
         assert message in one_line_error(r, 2, "train_model"), flags

@@ -150,6 +150,13 @@ def free_nats_mode(text: str) -> str:
     return text
 
 
+def actor_value(text: str) -> str:
+    """argparse type: ``imagined`` or ``data``."""
+    if text not in ("imagined", "data"):
+        raise argparse.ArgumentTypeError(f"expected imagined or data, got {text!r}")
+    return text
+
+
 def key_value(text: str) -> tuple[str, Any]:
     """argparse type for ``--opt KEY=VALUE``: the value as int, float, bool or string."""
     key, sep, raw = text.partition("=")
@@ -189,12 +196,14 @@ TRAIN_FLAGS: tuple[tuple[str, Callable[[str], Any], str], ...] = (
     ("kl_balance", unit_float, "share of the KL gradient that trains the prior (0.5: PlaNet's plain KL)"),
     ("value_expectile", fraction, "the value head's expectile tau (0.5: the data's mean return; above 0.5: the "
      "return of the data's better behaviour)"),
+    ("actor_value", actor_value, "with --actor on, what the value learns: imagined (the actor's return, Dreamer's) or "
+     "data (the data's return, which the actor then maximizes, as TD-MPC2's policy)"),
 )
 
 
 def add_train_config_args(p: argparse.ArgumentParser) -> None:
-    """``--batch --length --free-nats --free-nats-mode --kl-balance --value-expectile``: override the preset's
-    TrainConfig fields;
+    """``--batch --length --free-nats --free-nats-mode --kl-balance --value-expectile --actor-value``: override the
+    preset's TrainConfig fields;
     ``--value on|off``: its RSSMConfig's value head (``model_config_from_args``)."""
     g = p.add_argument_group("training (default: the preset's)")
     for name, kind, text in TRAIN_FLAGS:
@@ -216,27 +225,29 @@ def model_config_from_args(args: argparse.Namespace, config: Any, resumed_from: 
         for flag, given, saved in (("--value", value, config.value), ("--actor", actor, config.actor)):
             if given is not None:
                 refuse_changed(flag, given, "on" if saved else "off", resumed_from)
-        check_value_expectile(args, config)
-        return config
+        return config  # the training flags must match the run's (train_config_from_args), checked when it began
     if value is not None:
         config = dataclasses.replace(config, value=value == "on")
     if actor is not None:
         config = dataclasses.replace(config, actor=actor == "on", value=config.value or actor == "on")
-    check_value_expectile(args, config)
+    check_value_flags(args, config)
     return config
 
 
-def check_value_expectile(args: argparse.Namespace, config: Any) -> None:
-    """``--value-expectile`` shapes the data's value: refused without a value head or with an actor head (whose
-    value learns the actor's imagined return)."""
+def check_value_flags(args: argparse.Namespace, config: Any) -> None:
+    """``--actor-value`` needs the actor head; ``--value-expectile`` shapes the data's value: refused without a value
+    head, or with an actor head whose value learns the actor's imagined return."""
+    given = getattr(args, "actor_value", None)
+    if given is not None and not config.actor:
+        raise UsageError(f"--actor-value {given} needs the actor head: add --actor on")
     tau = getattr(args, "value_expectile", None)
     if tau is None or tau == 0.5:
         return
     if not config.value:
         raise UsageError(f"--value-expectile {tau} needs the value head: add --value on")
-    if config.actor:
-        raise UsageError(f"--value-expectile {tau}: the actor head's value learns the actor's return; "
-                         "drop --actor on or --value-expectile")
+    if config.actor and given != "data":
+        raise UsageError(f"--value-expectile {tau}: the actor head's value learns the actor's imagined return; "
+                         "add --actor-value data (or drop --value-expectile)")
 
 
 def train_config_from_args(args: argparse.Namespace, config: Any, resumed_from: Path | None = None) -> Any:

@@ -24,6 +24,7 @@ from world_model.learned.rssm import RSSM, Gaussian, LatentState, kl_divergence
 
 NONFINITE_POLICIES = ("stop", "skip")
 FREE_NATS_MODES = ("step", "mean")
+ACTOR_VALUES = ("imagined", "data")
 
 
 @dataclass(frozen=True)
@@ -70,6 +71,11 @@ class TrainConfig:
     """Adam learning rate of the actor head (Dreamer v1's; the value head keeps ``lr``)."""
     actor_entropy: float = 1e-4
     """Weight of the actor's entropy bonus (of its Gaussian before the tanh)."""
+    actor_value: str = "imagined"
+    """What the value head learns in a model with an actor head: ``imagined`` — the actor's return along its own
+    imagined rollouts (Dreamer's); ``data`` — the data's return, as without an actor (``value_loss``, its
+    expectile included), which the actor's imagined λ-returns are then bootstrapped with (TD-MPC2's policy
+    maximizes the value learned from the planner's data)."""
     actor_starts: int = 128
     """Filtered states of each batch the actor imagines from, evenly spaced over its B·L (0: all of them). Its
     imagination costs ~7x a world-model update from all 512 of the ``cpu`` preset's."""
@@ -133,9 +139,13 @@ def elbo(
     kl = kl_divergence(out.posterior, out.prior).mean()
     loss = obs_nll + config.reward_scale * reward_nll + config.kl_scale * kl_term(out.posterior, out.prior, config)
     parts = {"loss": loss, "obs_nll": obs_nll, "reward_nll": reward_nll, "kl": kl}  # "loss": the world model's
-    if model.actor_head is not None:  # the value learns the actor's imagined return instead (train_step)
-        parts["actor_loss"], parts["value_loss"] = actor_critic_losses(model, out.states.detach(), config, generator)
-        loss = loss + config.value_scale * parts["value_loss"]  # the actor's term is applied apart (train_step)
+    if model.actor_head is not None:  # the actor's term is applied apart (train_step)
+        if config.actor_value not in ACTOR_VALUES:
+            raise ValueError(f"actor_value must be one of {ACTOR_VALUES}, got {config.actor_value!r}")
+        parts["actor_loss"], imagined = actor_critic_losses(model, out.states.detach(), config, generator)
+        data_value = config.actor_value == "data"
+        parts["value_loss"] = value_loss(model, out.states.detach(), reward, config) if data_value else imagined
+        loss = loss + config.value_scale * parts["value_loss"]
     elif model.value_head is not None:  # minimized with the rest, reported apart (its scale is the return's)
         parts["value_loss"] = value_loss(model, out.states.detach(), reward, config)
         loss = loss + config.value_scale * parts["value_loss"]
