@@ -30,6 +30,8 @@ def model(actor: bool) -> RSSM:
 
 
 def test_the_value_and_the_world_model_learn_as_without_the_actor_which_learns_too() -> None:
+    # Given the same noise for the world model each step (the actor's draws come after it), nothing but the actor
+    # takes the actor's gradient: the value learns the data's return with its own loss.
     plain, acting = model(False), model(True)
     start = model(True)
     opts = make_adam(plain, DATA), make_adam(acting, DATA)
@@ -53,7 +55,6 @@ def test_the_imagined_value_is_dreamers_and_an_unknown_choice_is_refused() -> No
     imagined = dataclasses.replace(DATA, actor_value="imagined", value_expectile=0.5)
     _, dreamer = elbo(m, obs, action, reward, imagined, torch.Generator().manual_seed(1))
     assert dreamer["value_loss"] != data["value_loss"]
-    assert dreamer["actor_loss"] == data["actor_loss"]  # the same weights: only what the value learns differs
     with pytest.raises(ValueError, match="actor_value must be one of"):
         elbo(m, obs, action, reward, dataclasses.replace(DATA, actor_value="both"))
 

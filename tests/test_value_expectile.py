@@ -77,6 +77,8 @@ def test_the_flag_is_kept_with_the_run_and_refused_without_a_data_value(tiny_dat
     assert read_checkpoint(out)["train_config"]["value_expectile"] == 0.8
     changed = run_script("train_model", *common, "--steps", 4, "--value-expectile", "0.7", "--resume")
     assert "--value-expectile 0.7 differs from the run" in one_line_error(changed, 2, "train_model")
+    same = run_script("train_model", *common, "--steps", 3, "--value-expectile", "0.8", "--resume")  # the run's head
+    assert same.returncode == 0, same.stderr[-2000:]
     new = ["--data", tiny_dataset, "--preset", "tiny", "--rerun", "off", "--threads", "1", "--steps", 2]
     for flags, message in ((["--value-expectile", "0.8"], "--value-expectile 0.8 needs the value head"),
                            (["--value-expectile", "0.8", "--actor", "on"], "the actor head's value learns the actor's"),
@@ -84,3 +86,14 @@ def test_the_flag_is_kept_with_the_run_and_refused_without_a_data_value(tiny_dat
         r = run_script("train_model", *new, "--out", tmp_path / "x", *flags)
         assert message in one_line_error(r, 2, "train_model"), flags
         assert not (tmp_path / "x").exists()
+
+
+def test_the_online_loop_keeps_it_and_resumes_with_it(tmp_path: Path) -> None:
+    out = tmp_path / "agent"
+    common = ["--task", "cartpole-swingup", "--out", out, "--rerun", "off", "--preset", "tiny", "--episode-steps", 160,
+              "--seed-episodes", 1, "--updates-per-episode", 1, "--threads", 1]  # fmt: skip
+    r = run_script("train_agent", *common, "--env-steps", 320, "--value", "on", "--value-expectile", "0.8")
+    assert r.returncode == 0, r.stderr[-2000:]
+    r = run_script("train_agent", *common, "--env-steps", 480, "--value-expectile", "0.8", "--resume")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert read_checkpoint(out)["train_config"]["value_expectile"] == 0.8

@@ -212,12 +212,14 @@ def add_train_config_args(p: argparse.ArgumentParser) -> None:
                    help="a value head, learned by TD(lambda) and added at the planning horizon's end")
     g.add_argument("--actor", choices=("on", "off"), default=None,
                    help="an actor head learned in imagination (Dreamer's); the value head (implied) then learns "
-                        "the actor's return, and planning adds the actor's plan as a candidate")
+                        "the actor's return (--actor-value), and planning adds the actor's plan as a candidate")
 
 
-def model_config_from_args(args: argparse.Namespace, config: Any, resumed_from: Path | None = None) -> Any:
-    """The preset's RSSMConfig with ``--value`` and ``--actor`` applied (``--actor on`` implies the value head);
-    resuming (``resumed_from``, ``config`` the run's), a value other than the run's is refused."""
+def model_config_from_args(args: argparse.Namespace, config: Any, resumed_from: Path | None = None,
+                           check: bool = True) -> Any:  # fmt: skip
+    """The preset's RSSMConfig with ``--value`` and ``--actor`` applied (``--actor on`` implies the value head) and,
+    with ``check``, the flags that need a head checked (``check_value_flags``); resuming (``resumed_from``,
+    ``config`` the run's), a value other than the run's is refused."""
     value, actor = getattr(args, "value", None), getattr(args, "actor", None)
     if actor == "on" and value == "off":
         raise UsageError("--actor on needs the value head: drop --value off (--actor on implies --value on)")
@@ -230,7 +232,8 @@ def model_config_from_args(args: argparse.Namespace, config: Any, resumed_from: 
         config = dataclasses.replace(config, value=value == "on")
     if actor is not None:
         config = dataclasses.replace(config, actor=actor == "on", value=config.value or actor == "on")
-    check_value_flags(args, config)
+    if check:
+        check_value_flags(args, config)
     return config
 
 

@@ -157,7 +157,8 @@ def main(argv: list[str] | None = None) -> int:
     repeat, S, C = env.action_repeat, args.seed_episodes, args.updates_per_episode
     model_config, config = PRESETS[args.preset].model, PRESETS[args.preset].train
     config = _cli.train_config_from_args(args, config)
-    model_config = _cli.model_config_from_args(args, model_config)
+    resuming = args.resume and (Path(args.out) / "latest.pt").exists()  # then the run's heads decide (below)
+    model_config = _cli.model_config_from_args(args, model_config, check=not resuming)
     if env.max_decisions + 1 < config.length:
         raise UsageError(f"--episode-steps {args.episode_steps} gives {env.max_decisions} decisions per episode; "
                          f"preset {args.preset} trains on sequences of {config.length} rows, so give at least "

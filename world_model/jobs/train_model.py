@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     _cli.check_out(args.out)
     store = open_store(args.data)
-    if not args.resume:  # the model flags' conflicts before OUT is made (a resumed run checks them against its own)
+    if not (args.resume and (Path(args.out) / "latest.pt").exists()):  # a new run's flag conflicts before OUT is made
         from world_model.presets import PRESETS
 
         _cli.model_config_from_args(args, PRESETS[args.preset or "cpu"].model)

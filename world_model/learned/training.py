@@ -64,7 +64,7 @@ class TrainConfig:
     """τ of the value's regression to its targets: the loss weighs errors |τ − 1(target < V)| · (target − V)², so
     0.5 is the plain squared error (the mean return of the data's policy) and τ > 0.5 an upper expectile (IQL,
     Kostrikov et al. 2021): the return of the better behaviour the data holds, nearer the planner's own than the
-    noisy policy's that collected it. Applies to the data's value (models without an actor head)."""
+    noisy policy's that collected it. Applies to the data's value (no actor head, or ``actor_value = "data"``)."""
     actor_horizon: int = 15
     """Decisions the actor imagines from each filtered state (models with ``RSSMConfig.actor``; Dreamer's 15)."""
     actor_lr: float = 8e-5
