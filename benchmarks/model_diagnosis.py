@@ -3,8 +3,8 @@
     python benchmarks/model_diagnosis.py --model benchmarks/six-tasks/models/finger-spin --episodes 2 \\
         --json benchmarks/six-tasks/diagnosis/finger-spin.json
 
-Each episode is planned as the loop's evaluation plans it (CEM at the preset's budget, the value head when the
-model has one). Then, on the episode's own decisions (``world_model.learned.diagnosis``):
+Each episode is planned as the loop's evaluation plans it (CEM at the preset's budget, or at ``--horizon H``, the
+value head when the model has one). Then, on the episode's own decisions (``world_model.learned.diagnosis``):
 
 * the open-loop reward sums over the planner's horizon from every belief, along the actions really executed
   (the prior's mean path and the mean of ``--particles`` sampled paths, as the planner samples), against the
@@ -29,7 +29,10 @@ from data import atomic
 from world_model import cli as _cli
 
 
-def run(model_dir: Path, episodes: int, preset: str, particles: int, tail: int | None, seed: int) -> dict[str, Any]:
+def run(model_dir: Path, episodes: int, preset: str, particles: int, tail: int | None, seed: int,
+        horizon: int | None = None) -> dict[str, Any]:  # fmt: skip
+    import dataclasses
+
     from planner import make_optimizer
     from planner.mpc import MPC
     from planner.presets import options_for
@@ -48,6 +51,8 @@ def run(model_dir: Path, episodes: int, preset: str, particles: int, tail: int |
         raise _cli.UsageError(f"--tail {tail}: {spec.task}'s episodes have {env.max_decisions} decisions; "
                               f"give fewer")  # fmt: skip
     p = PRESETS[preset].planner
+    if horizon is not None:  # e.g. the loop's own --horizon, which the preset does not know
+        p = dataclasses.replace(p, horizon=horizon)
     opt = make_optimizer("cem", shape=(p.horizon, *env.action_shape), low=env.action_low, high=env.action_high,
                          seed=seed, **options_for("cem", p))  # fmt: skip
     agent = LatentAgent(model, MPC(opt, warm_start=p.warm_start, seed=seed), seed=seed)
@@ -108,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--particles", type=_cli.positive_int, default=8, help="sampled paths per window (default 8)")
     p.add_argument("--tail", type=_cli.nonnegative_int, default=None,
                    help="decisions left out at the episode's end for the value's check (default: half)")
+    p.add_argument("--horizon", type=_cli.positive_int, default=None,
+                   help="plan and predict open loop over H decisions (default: the preset's)")
     p.add_argument("--seed", type=_cli.nonnegative_int, default=0)
     p.add_argument("--threads", type=_cli.positive_int, default=1)
     args = p.parse_args(argv)
@@ -118,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     from world_model.learned.checkpoint import CheckpointError
 
     try:
-        out = run(args.model, args.episodes, args.preset, args.particles, args.tail, args.seed)
+        out = run(args.model, args.episodes, args.preset, args.particles, args.tail, args.seed, args.horizon)
     except CheckpointError as e:
         raise _cli.checkpoint_error(e, args.model) from None
     atomic.write_json(args.json, out)
