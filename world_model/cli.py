@@ -143,18 +143,15 @@ def nonnegative_float(text: str) -> float:
     return _number(text, float, lambda v: 0 <= v < math.inf, "a number >= 0")
 
 
-def free_nats_mode(text: str) -> str:
-    """argparse type: ``step`` or ``mean``."""
-    if text not in ("step", "mean"):
-        raise argparse.ArgumentTypeError(f"expected step or mean, got {text!r}")
-    return text
+def one_of(*options: str) -> Callable[[str], str]:
+    """argparse type: one of ``options`` (its error names them: "expected step or mean, got 'x'")."""
 
+    def parse(text: str) -> str:
+        if text not in options:
+            raise argparse.ArgumentTypeError(f"expected {' or '.join(options)}, got {text!r}")
+        return text
 
-def actor_value(text: str) -> str:
-    """argparse type: ``imagined`` or ``data``."""
-    if text not in ("imagined", "data"):
-        raise argparse.ArgumentTypeError(f"expected imagined or data, got {text!r}")
-    return text
+    return parse
 
 
 def key_value(text: str) -> tuple[str, Any]:
@@ -191,13 +188,13 @@ TRAIN_FLAGS: tuple[tuple[str, Callable[[str], Any], str], ...] = (
     ("batch", positive_int, "sequences per batch (B)"),
     ("length", positive_int, "steps per sequence (L)"),
     ("free_nats", nonnegative_float, "KL below this is not penalized"),
-    ("free_nats_mode", free_nats_mode, "step: clamp each time step's KL (PlaNet's); mean: clamp the batch's mean KL "
-     "(Dreamer v1/v2's)"),
+    ("free_nats_mode", one_of("step", "mean"), "step: clamp each time step's KL (PlaNet's); mean: clamp the batch's "
+     "mean KL (Dreamer v1/v2's)"),
     ("kl_balance", unit_float, "share of the KL gradient that trains the prior (0.5: PlaNet's plain KL)"),
     ("value_expectile", fraction, "the value head's expectile tau (0.5: the data's mean return; above 0.5: the "
      "return of the data's better behaviour)"),
-    ("actor_value", actor_value, "with --actor on, what the value learns: imagined (the actor's return, Dreamer's) or "
-     "data (the data's return, which the actor then maximizes, as TD-MPC2's policy)"),
+    ("actor_value", one_of("imagined", "data"), "with --actor on, what the value learns: imagined (the actor's "
+     "return, Dreamer's) or data (the data's return, which the actor then maximizes, as TD-MPC2's policy)"),
 )
 
 

@@ -214,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
         return round(wall_before + time.perf_counter() - wall0, 1)
 
     run = None  # a checkpoint exists only after the seed episodes
-    if args.resume and ckpt.exists():  # before the progress bar: a refusal is one line
+    if resuming:  # before the progress bar: a refusal is one line
         try:
             payload = read_checkpoint(ckpt)
             check_spec(TaskSpec(**payload["spec"]), ckpt, spec.task, spec.obs_shape)

@@ -142,9 +142,10 @@ def elbo(
     if model.actor_head is not None:  # the actor's term is applied apart (train_step)
         if config.actor_value not in ACTOR_VALUES:
             raise ValueError(f"actor_value must be one of {ACTOR_VALUES}, got {config.actor_value!r}")
-        parts["actor_loss"], imagined = actor_critic_losses(model, out.states.detach(), config, generator)
         data_value = config.actor_value == "data"
-        parts["value_loss"] = value_loss(model, out.states.detach(), reward, config) if data_value else imagined
+        parts["actor_loss"], imagined = actor_critic_losses(model, out.states.detach(), config, generator,
+                                                            imagined_value=not data_value)  # fmt: skip
+        parts["value_loss"] = value_loss(model, out.states.detach(), reward, config) if imagined is None else imagined
         loss = loss + config.value_scale * parts["value_loss"]
     elif model.value_head is not None:  # minimized with the rest, reported apart (its scale is the return's)
         parts["value_loss"] = value_loss(model, out.states.detach(), reward, config)
@@ -152,14 +153,15 @@ def elbo(
     return loss, parts
 
 
-def actor_critic_losses(model: RSSM, starts: LatentState, config: TrainConfig,
-                        generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:  # fmt: skip
+def actor_critic_losses(model: RSSM, starts: LatentState, config: TrainConfig, generator: torch.Generator | None = None,
+                        imagined_value: bool = True) -> tuple[Tensor, Tensor | None]:  # fmt: skip
     """Dreamer's actor and value losses from the (detached) filtered states ``starts [B, L]``.
 
     From every start the actor imagines ``actor_horizon`` decisions through the prior (sampled states, its own
     sampled actions); rewards and values along them give TD(λ) returns. The actor loss is minus their
     γ^t-weighted mean (its gradient flows back through the imagined dynamics, analytic as in Dreamer v1) minus
     the entropy bonus; the value loss regresses V on the detached imagined states to the detached returns.
+    Without ``imagined_value`` (the value learns the data's return instead) the value loss is None.
     Only the actor head may take the actor loss's gradient (``train_step`` keeps it from the world model and the
     value head, whose weights it reads)."""
     assert model.actor_head is not None and model.value_head is not None, "needs the actor and value heads"
@@ -186,6 +188,8 @@ def actor_critic_losses(model: RSSM, starts: LatentState, config: TrainConfig,
     returns = lambda_returns(reward, value, config.value_discount, config.value_lambda)  # [N, H]
     weights = config.value_discount ** torch.arange(H, device=dev, dtype=returns.dtype)
     actor_loss = -(returns * weights).mean() - config.actor_entropy * torch.stack(entropy, 1).mean()
+    if not imagined_value:
+        return actor_loss, None
     detached = traj.detach()
     v = model.value(LatentState(detached.deter[:, :-1], detached.stoch[:, :-1]))
     value_loss = 0.5 * (v - returns.detach()).pow(2).mean()
