@@ -9,17 +9,17 @@ if os.environ["MUJOCO_GL"] == "egl":
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import subprocess  # noqa: E402
-import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
+
+from warm_python import run_python  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def run_script(name: str, *args: object, timeout: float = 300, env: dict[str, str] | None = None
                ) -> subprocess.CompletedProcess:
-    """``python scripts/NAME.py ARGS`` from the project root, output captured."""
-    return subprocess.run([sys.executable, str(ROOT / "scripts" / f"{name}.py"), *map(str, args)],
-                          capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT)
+    """``python scripts/NAME.py ARGS`` from the project root, output captured (forked: warm_python.py)."""
+    return run_python([ROOT / "scripts" / f"{name}.py", *args], timeout=timeout, env=env, cwd=ROOT)
 
 
 def one_line_error(run: subprocess.CompletedProcess, code: int, script: str | None = None) -> str:

@@ -1,11 +1,12 @@
 """Bad input everywhere a user types or points: one table, one row per case, every script.
 
-Each row runs the real script as a subprocess and asserts: the exit code (2: the command is wrong —
-a value outside what is accepted, or a path that is missing, of the wrong kind or for another task;
-1: the run failed — a file that is there but damaged, no renderer, MuJoCo unusable), exactly one
-line on stderr that starts with ``SCRIPT.py: error:`` and contains the row's substring (the problem
-and what is accepted), no traceback, and nothing half-written: the fresh ``--out`` folder ``{new}``
-is never created and no file under the shared inputs changes.
+Each row runs the real script in a fresh process (forked from a warm python: warm_python.py) and
+asserts: the exit code (2: the command is wrong — a value outside what is accepted, or a path that is
+missing, of the wrong kind or for another task; 1: the run failed — a file that is there but damaged,
+no renderer, MuJoCo unusable), exactly one line on stderr that starts with ``SCRIPT.py: error:`` and
+contains the row's substring (the problem and what is accepted), no traceback, and nothing
+half-written: the fresh ``--out`` folder ``{new}`` is never created and no file under the shared
+inputs changes.
 
 "Not writable" ``--out`` folders: the tests run as root, where ``chmod`` does not stop writes, so
 the unwritable targets are a path under a regular file (``{file}/out``: mkdir fails with ENOTDIR)
@@ -29,6 +30,7 @@ import pytest
 if __name__ == "__main__":  # run as a script: the same setup conftest.py gives the tests
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+from warm_python import run_python
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -299,8 +301,7 @@ def run_case(c: Case, inputs: dict[str, str]) -> subprocess.CompletedProcess:
     if env.get("MUJOCO_GL") != "egl":
         env.pop("PYOPENGL_PLATFORM", None)
     args = [a.format(**inputs) for a in c.args]
-    return subprocess.run([sys.executable, str(ROOT / "scripts" / f"{c.script}.py"), *args], capture_output=True,
-                          text=True, timeout=120, env=env, cwd=ROOT)
+    return run_python([ROOT / "scripts" / f"{c.script}.py", *args], timeout=120, env=env, cwd=ROOT)
 
 
 def label(c: Case) -> str:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from warm_python import run_python
 
 from data.collect import episode_seeds, random_policy, run_episode
 from data.envs import make_env
@@ -20,9 +21,7 @@ SCRIPT = ROOT / "scripts" / "collect_data.py"
 
 
 def collect(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=300, env=env, cwd=ROOT
-    )
+    return run_python([SCRIPT, *args], timeout=300, env=env, cwd=ROOT)
 
 
 def test_run_episode_layout() -> None:

@@ -5,11 +5,11 @@ from __future__ import annotations
 import json
 import math
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from warm_python import run_python
 
 import planner
 
@@ -18,7 +18,7 @@ SCRIPT = ROOT / "scripts" / "race.py"
 
 
 def run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    return run_python([SCRIPT, *args], timeout=120, cwd=ROOT)
 
 
 @pytest.fixture(scope="module")

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from warm_python import run_python
 
 from data.collect import episode_seeds, random_policy, run_episode
 from data.envs import make_env
@@ -38,8 +39,7 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def run(*args: object, timeout: float = 120) -> subprocess.CompletedProcess:
     env = {**os.environ, "MUJOCO_GL": "egl"}
-    cmd = [sys.executable, str(SCRIPT), *map(str, args)]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT)
+    return run_python([SCRIPT, *args], timeout=timeout, env=env, cwd=ROOT)
 
 
 def metrics(out: Path) -> list[dict]:
