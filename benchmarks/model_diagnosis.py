@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -31,8 +32,6 @@ from world_model import cli as _cli
 
 def run(model_dir: Path, episodes: int, preset: str, particles: int, tail: int | None, seed: int,
         horizon: int | None = None) -> dict[str, Any]:  # fmt: skip
-    import dataclasses
-
     from planner import make_optimizer
     from planner.mpc import MPC
     from planner.presets import options_for
@@ -52,7 +51,7 @@ def run(model_dir: Path, episodes: int, preset: str, particles: int, tail: int |
                               f"give fewer")  # fmt: skip
     p = PRESETS[preset].planner
     if horizon is not None:  # e.g. the loop's own --horizon, which the preset does not know
-        p = dataclasses.replace(p, horizon=horizon)
+        p = replace(p, horizon=horizon)
     opt = make_optimizer("cem", shape=(p.horizon, *env.action_shape), low=env.action_low, high=env.action_high,
                          seed=seed, **options_for("cem", p))  # fmt: skip
     agent = LatentAgent(model, MPC(opt, warm_start=p.warm_start, seed=seed), seed=seed)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import runpy
 import select
 import signal
 import subprocess
@@ -25,6 +26,10 @@ import threading
 from pathlib import Path
 
 IGNORED = {"PYTEST_CURRENT_TEST"}
+
+
+def _comparable(env: dict[str, str]) -> dict[str, str]:
+    return {k: v for k, v in env.items() if k not in IGNORED}
 
 
 def _serve() -> None:
@@ -59,15 +64,13 @@ def _child(req: dict) -> None:
         os.dup2(f, fd)
         os.close(f)
     sys.argv = list(req["argv"])
-    import runpy
-
     runpy.run_path(req["argv"][0], run_name="__main__")
     raise SystemExit(0)  # the script returned: exit as the interpreter would, atexit handlers included
 
 
 class _Server:
     def __init__(self) -> None:
-        self.env = {k: v for k, v in os.environ.items() if k not in IGNORED}
+        self.env = _comparable(dict(os.environ))
         # -P: the server's own folder (tests/) is not put on sys.path, as it is not for a script's run
         self.proc = subprocess.Popen([sys.executable, "-P", __file__], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, bufsize=0, env=self.env)
@@ -109,17 +112,18 @@ class _Server:
 _server: _Server | None = None
 
 
-def run_python(argv: list[str], *, cwd: Path, timeout: float | None = None, env: dict[str, str] | None = None
+def run_python(argv: list[object], *, cwd: Path, timeout: float | None = None, env: dict[str, str] | None = None
                ) -> subprocess.CompletedProcess:
     """``subprocess.run([sys.executable, *argv], capture_output=True, text=True, ...)``, forked when it can be."""
     global _server
+    argv = [str(a) for a in argv]
     env = dict(os.environ) if env is None else dict(env)
     if os.environ.get("LATENT_MPC_TESTS_FORK") != "0":
         if _server is None:
             _server = _Server()
-        if {k: v for k, v in env.items() if k not in IGNORED} == _server.env:
-            return _server.run([str(a) for a in argv], env, cwd, timeout)
-    return subprocess.run([sys.executable, *map(str, argv)], capture_output=True, text=True, timeout=timeout,
+        if _comparable(env) == _server.env:
+            return _server.run(argv, env, cwd, timeout)
+    return subprocess.run([sys.executable, *argv], capture_output=True, text=True, timeout=timeout,
                           env=env, cwd=cwd)
 
 
