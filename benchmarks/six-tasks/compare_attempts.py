@@ -20,7 +20,9 @@ import math
 import sys
 from pathlib import Path
 
-TASKS = ("cartpole-swingup", "reacher-easy", "cheetah-run", "finger-spin", "ball_in_cup-catch", "walker-walk")
+from data import atomic
+from data.envs import PLANET_TASKS as TASKS
+
 SEEDS = (0, 1, 2)
 FIELDS = ("final", "eval_100k", "train_return", "openloop_mse")
 
@@ -109,9 +111,6 @@ def main() -> int:
         print(f"compare_attempts.py: error: --from-steps {args.from_steps}: expected 0 or more", file=sys.stderr)
         return 2
     result = compare(args.attempts, args.from_steps)
-    # Imported here so that --help and the checks above run without the project installed.
-    from data import atomic
-
     for path in (args.json, args.md):
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
