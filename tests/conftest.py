@@ -9,14 +9,50 @@ if os.environ["MUJOCO_GL"] == "egl":
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import subprocess  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable, Hashable  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from warm_python import run_python  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
+HANG_S = 1800.0
+"""The one timeout of the suite: a guard against a hung process, never a speed limit. Far longer than any
+single run here takes on the slowest, busiest machine the suite has met (waits on progress reset it)."""
 
-def run_script(name: str, *args: object, timeout: float = 300, env: dict[str, str] | None = None
+
+def fingerprint(folder: Path) -> frozenset[tuple[str, int, int]]:
+    """(path, size, mtime) of every file under ``folder``, hidden temp files included: changes with any write."""
+    found = set()
+    for p in folder.rglob("*") if folder.exists() else ():
+        try:
+            st = p.stat()
+        except FileNotFoundError:  # a temp file renamed or removed between listing and stat
+            continue
+        if not p.is_dir():
+            found.add((str(p), st.st_size, st.st_mtime_ns))
+    return frozenset(found)
+
+
+def wait_until(condition: Callable[[], bool], what: str, proc: subprocess.Popen | None = None,
+               progress: Callable[[], Hashable] | None = None, poll: float = 0.02) -> None:
+    """Poll until ``condition()`` holds: an event, never a moment.
+
+    Fails when ``proc`` ends first, or when ``progress()`` (say a folder's fingerprint) has not changed for
+    ``HANG_S`` seconds: nothing is happening any more, however slow the machine. Without ``progress``, when
+    ``HANG_S`` pass in all."""
+    seen, since = (progress() if progress else None), time.monotonic()
+    while not condition():
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"{what}: the process ended first (exit code {proc.returncode})")
+        if progress is not None and (now := progress()) != seen:
+            seen, since = now, time.monotonic()
+        assert time.monotonic() - since < HANG_S, f"{what}: nothing progressed for {HANG_S:.0f} s"
+        time.sleep(poll)
+
+
+def run_script(name: str, *args: object, timeout: float = HANG_S, env: dict[str, str] | None = None
                ) -> subprocess.CompletedProcess:
     """``python scripts/NAME.py ARGS`` from the project root, output captured (forked: warm_python.py)."""
     return run_python([ROOT / "scripts" / f"{name}.py", *args], timeout=timeout, env=env, cwd=ROOT)

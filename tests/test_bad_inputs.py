@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 import pytest
+from conftest import HANG_S
 
 if __name__ == "__main__":  # run as a script: the same setup conftest.py gives the tests
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -301,7 +302,7 @@ def run_case(c: Case, inputs: dict[str, str]) -> subprocess.CompletedProcess:
     if env.get("MUJOCO_GL") != "egl":
         env.pop("PYOPENGL_PLATFORM", None)
     args = [a.format(**inputs) for a in c.args]
-    return run_python([ROOT / "scripts" / f"{c.script}.py", *args], timeout=120, env=env, cwd=ROOT)
+    return run_python([ROOT / "scripts" / f"{c.script}.py", *args], timeout=HANG_S, env=env, cwd=ROOT)
 
 
 def label(c: Case) -> str:
@@ -342,7 +343,7 @@ def test_run_main_reports_an_unusable_mujoco_in_one_line_but_not_bugs(error: str
     their traceback."""
     code = ("import sys; sys.argv[0] = 'x.py'; from world_model import cli as _cli\n"
             f"def main(argv):\n    raise {error}\n_cli.run_main(main)")
-    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=HANG_S)
     assert run.returncode == 1
     if "MUJOCO_GL" in error:
         assert run.stderr.startswith("x.py: error: MuJoCo cannot start with MUJOCO_GL=") and "use MUJOCO_GL=egl" in (

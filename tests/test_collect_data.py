@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import HANG_S, fingerprint, wait_until
 from warm_python import run_python
 
 from data.collect import episode_seeds, random_policy, run_episode
@@ -21,7 +22,7 @@ SCRIPT = ROOT / "scripts" / "collect_data.py"
 
 
 def collect(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
-    return run_python([SCRIPT, *args], timeout=300, env=env, cwd=ROOT)
+    return run_python([SCRIPT, *args], timeout=HANG_S, env=env, cwd=ROOT)
 
 
 def test_run_episode_layout() -> None:
@@ -144,19 +145,17 @@ def test_pixels_without_renderer_exit_1(tmp_path: Path) -> None:
 
 def test_killed_collection_keeps_finished_episodes_and_resumes(tmp_path: Path) -> None:
     import signal
-    import time
 
     args = ["--task", "cartpole-swingup", "--episodes", "200", "--episode-steps", "400", "--out", str(tmp_path)]
     proc = subprocess.Popen(
         [sys.executable, str(SCRIPT), *args], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
-    try:
-        deadline = time.monotonic() + 120
-        while len(list(tmp_path.glob("episode-*.npz"))) < 2 and time.monotonic() < deadline:
-            time.sleep(0.02)
+    try:  # the event: two finished episodes
+        wait_until(lambda: len(list(tmp_path.glob("episode-*.npz"))) >= 2, "two episodes", proc,
+                   progress=lambda: fingerprint(tmp_path))
     finally:
         proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=30)
+        proc.wait(timeout=HANG_S)
     store = EpisodeStore.open(tmp_path)
     n = store.verify()  # every visible episode is whole
     assert 2 <= n < 200

@@ -7,7 +7,7 @@ import subprocess
 import sys
 
 import pytest
-from conftest import ROOT
+from conftest import HANG_S, ROOT
 
 TOOL = ROOT / "benchmarks" / "six-tasks" / "compare_attempts.py"
 ATTEMPT_2 = ROOT / "benchmarks" / "six-tasks" / "attempt-2"
@@ -27,7 +27,7 @@ def test_compare_matches_each_attempts_own_summary(tmp_path):
     out = tmp_path / "out" / "cmp.json"
     r = subprocess.run([sys.executable, str(TOOL), str(ATTEMPT_2), str(partial), "--from-steps", "90000",
                         "--json", str(out), "--md", str(tmp_path / "out" / "cmp.md")],
-                       capture_output=True, text=True, timeout=120, cwd=ROOT)  # fmt: skip
+                       capture_output=True, text=True, timeout=HANG_S, cwd=ROOT)  # fmt: skip
     assert r.returncode == 0, r.stderr[-2000:]
     got = json.loads(out.read_text())["attempts"]
     summary = json.loads((ATTEMPT_2 / "summary.json").read_text())
@@ -51,6 +51,6 @@ def test_compare_matches_each_attempts_own_summary(tmp_path):
 def test_compare_rejects_a_folder_that_is_not_an_attempt(tmp_path):
     out = tmp_path / "cmp.json"
     r = subprocess.run([sys.executable, str(TOOL), str(tmp_path), "--json", str(out)],
-                       capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
+                       capture_output=True, text=True, timeout=HANG_S, cwd=ROOT)  # fmt: skip
     assert r.returncode == 2 and "holds no runs/ folder" in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and not out.exists()

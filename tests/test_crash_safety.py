@@ -1,13 +1,17 @@
 """Crash safety, by killing real processes: collect-data, train-model and the online loop (train_agent).
 
 ``kill_loop`` starts a script as a subprocess (always the command a user would rerun after a crash:
-collect-data appends, the others ``--resume``), waits until it has started writing (any file in its
-folder changes), lets it run a random extra moment (seeded), and sends SIGKILL — or SIGINT, after
-which the process must exit with 130 within seconds and without a traceback. After every signal it
-checks what is on disk: every episode file loads and validates, meta.json is intact, the newest
-checkpoint loads, and the counters (episodes, env steps, model steps, curve rows) never go backwards
-and agree with each other. Then the resumed run finishes, and its result must be bit-identical to an
-uninterrupted run's: nothing lost, nothing counted twice.
+collect-data appends, the others ``--resume``) on a run too long to finish during the loop, waits for new
+progress since the previous signal (one more episode or checkpointed step than was on disk), lets it run a
+random number of further writes (seeded), and sends SIGKILL — or SIGINT, after which the process must exit
+with 130 and without a traceback. After every signal it checks what is on disk: every episode file loads and
+validates, meta.json is intact, the newest checkpoint loads, and the counters (episodes, env steps, model
+steps, curve rows) never go backwards and agree with each other. Then the resumed run finishes a little past
+where the loop left it, and its result must be bit-identical to an uninterrupted run's of the same length:
+nothing lost, nothing counted twice.
+
+Every signal of the plan is delivered, on a slow machine as on a fast one: the loop waits on progress,
+never on the clock (a wait fails only when nothing at all changes for ``HANG_S`` seconds).
 
 The default run does a few signals per script; ``pytest -m stress tests/test_crash_safety.py`` does
 20 SIGKILLs and 5 SIGINTs per script (a few minutes) and prints how many each survived (with
@@ -31,12 +35,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT
+from conftest import HANG_S, ROOT, fingerprint, wait_until
 
 from data.store import EpisodeStore
 from world_model.learned.checkpoint import load_model, read_checkpoint
 
 CARTPOLE = ["--task", "cartpole-swingup"]
+ENDLESS = 10**6
+"""The kill loop's run length (episodes, steps, env steps): far more than the loop reaches, so the run never
+finishes before the plan's last signal; the comparison then resumes to a length just past where it stopped."""
 
 
 # ---------------------------------------------------------------------------------------------- harness
@@ -50,13 +57,16 @@ class Target:
     argv: list[str]
     """Arguments of ``scripts/NAME.py``: the command that starts the run and continues it after a crash."""
     folder: Path
-    """Where it writes (watched for the first sign of progress after each start)."""
+    """Where it writes (watched for progress and for the writes before each signal)."""
     check: Callable[[], dict[str, int]]
     """Validate everything on disk (raise on damage) and return the counters, which must never decrease."""
+    progress: Callable[[], int]
+    """A cheap count of what is done and kept on disk (finished episodes, logged steps): each signal waits
+    until it exceeds its value at the previous signal."""
     writes: int
-    """After each start, wait for 1..writes changes to the folder (seeded) ..."""
+    """After that progress, wait for 0..writes-1 further changes to the folder (seeded) ..."""
     span: float
-    """... then up to this many seconds more (uniform) before the signal."""
+    """... then up to this many seconds more (uniform; it only moves where the signal lands)."""
     after_sigint: Callable[[dict[str, int]], None] = lambda counters: None
     """Extra checks once a SIGINT'd process has exited (that it saved what it could)."""
 
@@ -85,19 +95,6 @@ class Report:
         return f"{name}: survived {kills} SIGKILL + {ints} SIGINT with zero loss in {self.seconds:.0f} s; last {last}"
 
 
-def fingerprint(folder: Path) -> set[tuple[str, int, int]]:
-    """(path, size, mtime) of every file under ``folder``, hidden temp files included (the run's first sign)."""
-    found = set()
-    for p in folder.rglob("*") if folder.exists() else ():
-        try:
-            st = p.stat()
-        except FileNotFoundError:  # a temp file renamed or removed between listing and stat
-            continue
-        if not p.is_dir():
-            found.add((str(p), st.st_size, st.st_mtime_ns))
-    return found
-
-
 def default_sigint() -> None:
     """In the child before exec: SIGINT as in a foreground process. A test run started in the background
     (``cmd &`` in a script) inherits SIGINT ignored, and a SIGINT landing before the script installs
@@ -105,11 +102,19 @@ def default_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def kill_loop(target: Target, kills: int, interrupts: int, seed: int, limit_s: float) -> Report:
-    """Start, signal, check, repeat: ``kills`` SIGKILLs and ``interrupts`` SIGINTs in a seeded order.
+def progressed(target: Target, proc: subprocess.Popen, done: int, writes: int, what: str) -> None:
+    """Wait until the run has kept more than ``done`` (new progress), then for ``writes`` more folder changes."""
+    what = f"{target.name} before {what}"
+    watch = lambda: fingerprint(target.folder)  # noqa: E731
+    wait_until(lambda: target.progress() > done, what, proc, progress=watch)
+    for _ in range(writes):
+        before = watch()
+        wait_until(lambda b=before: watch() != b, what, proc, progress=watch)
 
-    Stops early when the run finishes on its own or after ``limit_s`` seconds.
-    """
+
+def kill_loop(target: Target, kills: int, interrupts: int, seed: int) -> Report:
+    """Start, signal, check, repeat: ``kills`` SIGKILLs and ``interrupts`` SIGINTs in a seeded order, every one
+    of them delivered (the run is too long to end first, and each wait is for progress, not for time)."""
     rng = random.Random(seed)
     plan = ["SIGKILL"] * kills + ["SIGINT"] * interrupts
     rng.shuffle(plan)
@@ -117,43 +122,31 @@ def kill_loop(target: Target, kills: int, interrupts: int, seed: int, limit_s: f
     previous = target.check()
     log = target.folder.parent / f"{target.name}-stderr.log"
     for sig in plan:
-        if time.monotonic() - start > limit_s:
-            break
-        before = fingerprint(target.folder)
+        done = target.progress()
         with open(log, "w") as err:
             proc = subprocess.Popen([sys.executable, str(ROOT / "scripts" / f"{target.name}.py"), *target.argv],
                                     cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err, preexec_fn=default_sigint)
         try:
-            # Mostly after the restarted run has written a random number of times (so signals land
-            # all along the run: mid-episode, mid-write, mid-update); one SIGKILL in five at any
-            # moment from the start (imports, opening the folder, fast-forwarding on resume).
+            # Mostly after new progress and a random number of further writes (so signals land all along
+            # the run: mid-episode, mid-write, mid-update); one SIGKILL in five at any moment from the start
+            # (imports, opening the folder, fast-forwarding on resume).
             early = sig == "SIGKILL" and rng.random() < 0.2
-            need, deadline = (0 if early else rng.randint(1, target.writes)), time.monotonic() + 120
-            while need and proc.poll() is None:
-                assert time.monotonic() < deadline, f"{target.name} made no progress in 120 s"
-                time.sleep(0.02)
-                now = fingerprint(target.folder)
-                if now != before:
-                    need, before = need - 1, now
+            if not early:
+                progressed(target, proc, done, rng.randrange(target.writes), f"{sig} #{len(report.signals) + 1}")
             time.sleep(rng.uniform(0, 2.0 if early else target.span))
-            if proc.poll() is not None:  # finished before the signal: the loop is over
-                assert proc.returncode == 0, log.read_text()[-2000:]
-                break
-            sent = time.monotonic()
+            assert proc.poll() is None, f"{target.name} ended ({proc.returncode}) first: {log.read_text()[-2000:]}"
             proc.send_signal(signal.SIGKILL if sig == "SIGKILL" else signal.SIGINT)
-            code = proc.wait(timeout=30)
+            code = proc.wait(timeout=HANG_S)  # a hang guard: how fast it stops is not the question
         finally:
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
         stderr = log.read_text()
-        finished = code == 0  # the signal came as the finished run was shutting down
         if sig == "SIGINT":
-            assert time.monotonic() - sent < 15, f"{target.name} took {time.monotonic() - sent:.1f} s to stop"
-            assert code in (130, 0), (code, stderr[-2000:])
+            assert code == 130, (code, stderr[-2000:])
             assert "Traceback" not in stderr, stderr[-3000:]
         else:
-            assert code in (-signal.SIGKILL, 0), (code, stderr[-2000:])
+            assert code == -signal.SIGKILL, (code, stderr[-2000:])
         now = target.check()
         if sig == "SIGINT":
             target.after_sigint(now)
@@ -162,29 +155,26 @@ def kill_loop(target: Target, kills: int, interrupts: int, seed: int, limit_s: f
         report.signals.append(sig)
         report.counters.append(now)
         previous = now
-        if finished:
-            break
     report.seconds = time.monotonic() - start
     return report
 
 
-def script(name: str, *args: object, timeout: float = 600) -> subprocess.CompletedProcess:
+def script(name: str, *args: object) -> subprocess.CompletedProcess:
     run = subprocess.run([sys.executable, str(ROOT / "scripts" / f"{name}.py"), *map(str, args)], cwd=ROOT,
-                         capture_output=True, text=True, timeout=timeout)
+                         capture_output=True, text=True, timeout=HANG_S)
     assert run.returncode == 0, run.stderr[-3000:]
     return run
 
 
 class Background:
-    """An uninterrupted reference run, started now and waited for later (it uses the core the kill loop
-    leaves idle while it waits for the signal's moment)."""
+    """An uninterrupted reference run, started now and waited for later (beside the resumed run's end)."""
 
     def __init__(self, name: str, *args: object) -> None:
         self.proc = subprocess.Popen([sys.executable, str(ROOT / "scripts" / f"{name}.py"), *map(str, args)],
                                      cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
     def wait(self) -> None:
-        _, err = self.proc.communicate(timeout=900)
+        _, err = self.proc.communicate(timeout=HANG_S)
         assert self.proc.returncode == 0, err[-3000:]
 
 
@@ -203,6 +193,11 @@ def check_dataset(root: Path, meta: dict[str, object]) -> dict[str, int]:
     meta.setdefault("meta", found)
     assert found == meta["meta"], "meta.json changed"
     return {"episodes": n, "env_steps": store.num_env_steps}
+
+
+def episode_files(root: Path) -> int:
+    """Finished episodes in a dataset folder (each appears at once, by a rename)."""
+    return len(list(root.glob("episode-*.npz"))) if root.exists() else 0
 
 
 def check_checkpoint(out: Path) -> int:
@@ -251,13 +246,13 @@ def same_datasets(a: Path, b: Path) -> None:
 
 def collect_target(folder: Path, span: float) -> Target:
     out, meta = folder / "data", {}
-    return Target("collect_data", [*CARTPOLE, "--episode-steps", "400", "--episodes", "100000", "--out", str(out)],
-                  out, lambda: check_dataset(out, meta), writes=4, span=span)
+    return Target("collect_data", [*CARTPOLE, "--episode-steps", "400", "--episodes", str(ENDLESS), "--out", str(out)],
+                  out, lambda: check_dataset(out, meta), lambda: episode_files(out), writes=3, span=span)
 
 
-def crash_collect(tmp: Path, kills: int, interrupts: int, seed: int, limit_s: float) -> Report:
+def crash_collect(tmp: Path, kills: int, interrupts: int, seed: int) -> Report:
     target = collect_target(tmp, span=0.3)
-    report = kill_loop(target, kills, interrupts, seed, limit_s)
+    report = kill_loop(target, kills, interrupts, seed)
     n = target.check()["episodes"]
     whole = Background("collect_data", *CARTPOLE, "--episode-steps", 400, "--episodes", n + 1, "--out", tmp / "whole")
     script("collect_data", *CARTPOLE, "--episode-steps", 400, "--episodes", 1, "--out", target.folder)
@@ -268,18 +263,19 @@ def crash_collect(tmp: Path, kills: int, interrupts: int, seed: int, limit_s: fl
 
 
 def test_collect_data_survives_kills(tmp_path: Path) -> None:
-    report = crash_collect(tmp_path, kills=3, interrupts=1, seed=1, limit_s=30)
-    assert len(report.signals) >= 3, report.signals
+    report = crash_collect(tmp_path, kills=3, interrupts=1, seed=1)
+    assert report.signals.count("SIGKILL") == 3 and report.signals.count("SIGINT") == 1, report.signals
     print(report.summary("collect_data"))
 
 
 # ---------------------------------------------------------------------------------------------- train-model
 
-TRAIN = ["--eval-every", "5", "--checkpoint-every", "5", "--preset", "tiny", "--threads", "1", "--val-fraction",
-         "0.25", "--val-batches", "1", "--rerun", "off"]
+EVERY = 5
+TRAIN = ["--eval-every", str(EVERY), "--checkpoint-every", str(EVERY), "--preset", "tiny", "--threads", "1",
+         "--val-fraction", "0.25", "--val-batches", "1", "--rerun", "off"]
 
 
-def train_target(data: Path, folder: Path, steps: int, span: float) -> Target:
+def train_target(data: Path, folder: Path, span: float) -> Target:
     out = folder / "model"
 
     def check() -> dict[str, int]:
@@ -287,18 +283,23 @@ def train_target(data: Path, folder: Path, steps: int, span: float) -> Target:
         metrics_steps(out)
         return {"model_steps": step}
 
+    def logged() -> int:  # steps validated and logged (a cut last line does not count)
+        path = out / "metrics.jsonl"
+        return sum(1 for line in path.read_text().split("\n") if line.endswith("}")) if path.exists() else 0
+
     def after_sigint(counters: dict[str, int]) -> None:  # Ctrl-C saves the step it stopped at
         assert counters["model_steps"] >= max(metrics_steps(out), default=0)
 
-    argv = ["--data", str(data), "--out", str(out), "--steps", str(steps), "--resume", *TRAIN]
-    return Target("train_model", argv, out, check, writes=6, span=span, after_sigint=after_sigint)
+    argv = ["--data", str(data), "--out", str(out), "--steps", str(ENDLESS), "--resume", *TRAIN]
+    return Target("train_model", argv, out, check, logged, writes=6, span=span, after_sigint=after_sigint)
 
 
-def crash_train(data: Path, tmp: Path, steps: int, kills: int, interrupts: int, seed: int, limit_s: float) -> Report:
-    target = train_target(data, tmp, steps, span=0.3)
+def crash_train(data: Path, tmp: Path, kills: int, interrupts: int, seed: int) -> Report:
+    target = train_target(data, tmp, span=0.3)
+    report = kill_loop(target, kills, interrupts, seed)
+    steps = (target.check()["model_steps"] // EVERY + 2) * EVERY  # a little past the loop's end, on the grid
     whole = Background("train_model", "--data", data, "--out", tmp / "whole", "--steps", steps, *TRAIN)
-    report = kill_loop(target, kills, interrupts, seed, limit_s)
-    script("train_model", *target.argv)
+    script("train_model", *[str(steps) if a == str(ENDLESS) else a for a in target.argv])
     whole.wait()
     a, b = torch.load(tmp / "whole" / "latest.pt"), torch.load(target.folder / "latest.pt")
     assert a["step"] == b["step"] == steps
@@ -319,19 +320,19 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_train_model_survives_kills(dataset: Path, tmp_path: Path) -> None:
-    report = crash_train(dataset, tmp_path, steps=150, kills=3, interrupts=1, seed=2, limit_s=40)
-    assert len(report.signals) >= 3, report.signals
+    report = crash_train(dataset, tmp_path, kills=3, interrupts=1, seed=2)
+    assert report.signals.count("SIGKILL") == 3 and report.signals.count("SIGINT") == 1, report.signals
     print(report.summary("train_model"))
 
 
 # ---------------------------------------------------------------------------------------------- the online loop
 
-S, C = 2, 8
-AGENT = [*CARTPOLE, "--episode-steps", "160", "--seed-episodes", str(S), "--updates-per-episode", str(C),
+S, C, EPISODE = 2, 8, 160
+AGENT = [*CARTPOLE, "--episode-steps", str(EPISODE), "--seed-episodes", str(S), "--updates-per-episode", str(C),
          "--eval-every", "480", "--preset", "tiny", "--threads", "1", "--rerun", "off"]
 
 
-def agent_target(folder: Path, env_steps: int, span: float) -> Target:
+def agent_target(folder: Path, span: float) -> Target:
     out, meta = folder / "agent", {}
 
     def check() -> dict[str, int]:
@@ -348,15 +349,16 @@ def agent_target(folder: Path, env_steps: int, span: float) -> Target:
         assert len(rows) <= n, (len(rows), n)
         return {**data, "model_steps": step, "curve_rows": len(rows)}
 
-    argv = [*AGENT, "--env-steps", str(env_steps), "--out", str(out), "--resume"]
-    return Target("train_agent", argv, out, check, writes=8, span=span)
+    argv = [*AGENT, "--env-steps", str(ENDLESS), "--out", str(out), "--resume"]
+    return Target("train_agent", argv, out, check, lambda: episode_files(out / "data"), writes=8, span=span)
 
 
-def crash_agent(tmp: Path, env_steps: int, kills: int, interrupts: int, seed: int, limit_s: float) -> Report:
-    target = agent_target(tmp, env_steps, span=1.0)
+def crash_agent(tmp: Path, kills: int, interrupts: int, seed: int) -> Report:
+    target = agent_target(tmp, span=1.0)
+    report = kill_loop(target, kills, interrupts, seed)
+    env_steps = (target.check()["episodes"] + 1) * EPISODE  # one episode past the loop's end
     whole = Background("train_agent", *AGENT, "--env-steps", env_steps, "--out", tmp / "whole")
-    report = kill_loop(target, kills, interrupts, seed, limit_s)
-    script("train_agent", *target.argv)
+    script("train_agent", *[str(env_steps) if a == str(ENDLESS) else a for a in target.argv])
     target.check()
     whole.wait()
     same_datasets(target.folder / "data", tmp / "whole" / "data")
@@ -367,8 +369,8 @@ def crash_agent(tmp: Path, env_steps: int, kills: int, interrupts: int, seed: in
 
 
 def test_online_loop_survives_kills(tmp_path: Path) -> None:
-    report = crash_agent(tmp_path, env_steps=960, kills=2, interrupts=1, seed=3, limit_s=40)
-    assert len(report.signals) >= 2, report.signals
+    report = crash_agent(tmp_path, kills=2, interrupts=1, seed=3)
+    assert report.signals.count("SIGKILL") == 2 and report.signals.count("SIGINT") == 1, report.signals
     print(report.summary("train_agent"))
 
 
@@ -379,7 +381,7 @@ STRESS_KILLS, STRESS_INTERRUPTS = 20, 5
 
 @pytest.mark.stress
 def test_stress_collect_data(tmp_path: Path, stress_out: Path | None) -> None:
-    report = crash_collect(tmp_path, STRESS_KILLS, STRESS_INTERRUPTS, seed=11, limit_s=600)
+    report = crash_collect(tmp_path, STRESS_KILLS, STRESS_INTERRUPTS, seed=11)
     report.write(stress_out, "collect_data")
     print(report.summary("collect_data"))
     assert len(report.signals) == STRESS_KILLS + STRESS_INTERRUPTS, report.signals
@@ -387,8 +389,7 @@ def test_stress_collect_data(tmp_path: Path, stress_out: Path | None) -> None:
 
 @pytest.mark.stress
 def test_stress_train_model(dataset: Path, tmp_path: Path, stress_out: Path | None) -> None:
-    report = crash_train(dataset, tmp_path, steps=1500, kills=STRESS_KILLS, interrupts=STRESS_INTERRUPTS, seed=12,
-                         limit_s=900)
+    report = crash_train(dataset, tmp_path, STRESS_KILLS, STRESS_INTERRUPTS, seed=12)
     report.write(stress_out, "train_model")
     print(report.summary("train_model"))
     assert len(report.signals) == STRESS_KILLS + STRESS_INTERRUPTS, report.signals
@@ -396,8 +397,7 @@ def test_stress_train_model(dataset: Path, tmp_path: Path, stress_out: Path | No
 
 @pytest.mark.stress
 def test_stress_online_loop(tmp_path: Path, stress_out: Path | None) -> None:
-    report = crash_agent(tmp_path, env_steps=160 * 50, kills=STRESS_KILLS, interrupts=STRESS_INTERRUPTS, seed=13,
-                         limit_s=900)
+    report = crash_agent(tmp_path, STRESS_KILLS, STRESS_INTERRUPTS, seed=13)
     report.write(stress_out, "train_agent")
     print(report.summary("train_agent"))
     assert len(report.signals) == STRESS_KILLS + STRESS_INTERRUPTS, report.signals

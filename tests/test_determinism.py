@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT
+from conftest import HANG_S, ROOT
 
 from data.store import EpisodeStore
 
@@ -32,7 +32,7 @@ def runs(*commands: tuple[str, list[object]]) -> None:
     procs = [subprocess.Popen([sys.executable, str(ROOT / "scripts" / f"{name}.py"), *map(str, args)], cwd=ROOT,
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
              for name, args in commands]  # fmt: skip
-    errors = [p.communicate(timeout=600)[1] for p in procs]
+    errors = [p.communicate(timeout=HANG_S)[1] for p in procs]
     for (name, _), p, err in zip(commands, procs, errors, strict=True):
         assert p.returncode == 0, f"{name}: {err[-3000:]}"
 

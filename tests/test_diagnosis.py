@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import ROOT, run_script
+from conftest import HANG_S, ROOT, run_script
 
 from world_model.learned import diagnosis
 from world_model.learned.rssm import RSSM, RSSMConfig
@@ -67,14 +67,14 @@ def test_the_benchmark_plans_real_episodes_and_writes_its_json(tiny_dataset: Pat
     out = tmp_path / "diag.json"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "model_diagnosis.py"), "--model", str(trained), "--episodes", "1",
            "--preset", "tiny", "--particles", "2", "--json", str(out)]  # fmt: skip
-    done = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=600)
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=HANG_S)
     assert done.returncode == 0, done.stderr[-2000:]
     d = json.loads(out.read_text())
     assert d["task"] == "cartpole-swingup" and len(d["episodes"]) == 1 and d["value_head"] is True
     assert d["episodes"][0]["decisions"] == 125 and d["tail"] == 62
     assert {"open_loop_sampled.bias", "value.corr", "return"} <= set(d["mean"])
     bad = subprocess.run([*cmd[:2], "--model", str(tmp_path / "none"), "--json", str(out)], capture_output=True,
-                         text=True, cwd=ROOT, timeout=120)  # fmt: skip
+                         text=True, cwd=ROOT, timeout=HANG_S)  # fmt: skip
     assert bad.returncode == 2 and "no such folder" in bad.stderr and "Traceback" not in bad.stderr
 
 

@@ -12,14 +12,13 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 import ray
-from conftest import ROOT, one_line_error, run_script
+from conftest import HANG_S, ROOT, fingerprint, one_line_error, run_script, wait_until
 
 from data.store import EpisodeStore
 
@@ -54,12 +53,9 @@ def ray_processes(title: str) -> list[int]:
     return pids
 
 
-def wait_for(condition, proc: subprocess.Popen, what: str, timeout: float = 240) -> None:  # noqa: ANN001
-    deadline = time.monotonic() + timeout
-    while not condition():
-        assert proc.poll() is None, f"{what}: the process ended first ({proc.returncode})"
-        assert time.monotonic() < deadline, f"{what}: not within {timeout} s"
-        time.sleep(0.05)
+def wait_for(condition, proc: subprocess.Popen, what: str, folder: Path) -> None:  # noqa: ANN001
+    """Until ``condition()``: fails if ``proc`` ends first or nothing under ``folder`` changes for HANG_S."""
+    wait_until(condition, what, proc, progress=lambda: fingerprint(folder), poll=0.05)
 
 
 def results(out: Path) -> dict[str, dict]:
@@ -93,10 +89,10 @@ def test_a_killed_worker_is_retried_and_the_grid_completes(tmp_path: Path, ray_a
     run = out / "cartpole-swingup" / "cem" / "s0"
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:  # the file event: the first episode's results are written, the second episode is running
-        wait_for(lambda: (run / "results.json").exists(), proc, "first episode")
+        wait_for(lambda: (run / "results.json").exists(), proc, "first episode", out)
         pid = json.loads((run / "attempt.json").read_text())["pid"]
         os.kill(pid, signal.SIGKILL)
-        stdout, stderr = proc.communicate(timeout=300)
+        stdout, stderr = proc.communicate(timeout=HANG_S)
     finally:
         proc.kill()
     assert proc.returncode == 0, stderr[-2000:]
@@ -120,11 +116,11 @@ def test_collection_on_actors_survives_a_killed_actor_and_equals_one_worker(tmp_
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
     try:  # the file event: the first published episode; the actors are busy with the next ones
         wait_for(lambda: two.is_dir() and any(p.name.startswith("episode-") for p in two.iterdir()), proc,
-                 "first episode")
+                 "first episode", tmp_path)
         victims = ray_processes("EpisodeCollector")
         assert victims, "no collector process found"
         os.kill(victims[0], signal.SIGKILL)
-        _, stderr = proc.communicate(timeout=300)
+        _, stderr = proc.communicate(timeout=HANG_S)
     finally:
         proc.kill()
     assert proc.returncode == 0, stderr[-2000:]

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import HANG_S
 
 from data.collect import random_policy, run_episode
 from data.envs import (
@@ -166,6 +167,7 @@ def test_render_unavailable_is_a_clear_render_error() -> None:
     )
     env = {**os.environ, "MUJOCO_GL": "off"}
     env.pop("PYOPENGL_PLATFORM", None)
-    run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
+                         timeout=HANG_S)
     assert run.returncode == 0, run.stderr
     assert "RENDER-ERROR cannot render cartpole-swingup" in run.stdout and "MUJOCO_GL" in run.stdout

@@ -10,7 +10,7 @@ from collections.abc import Callable
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import ROOT, one_line_error, run_script
+from conftest import HANG_S, ROOT, one_line_error, run_script
 from torch import Tensor, nn
 
 import planner
@@ -186,13 +186,13 @@ def test_bench_contenders_plan_within_bounds() -> None:
      (["--device", "tpu"], "--device")],
 )  # fmt: skip
 def test_bench_script_rejects_bad_arguments(args: list[str], needle: str) -> None:
-    line = one_line_error(run_script("bench_planner", *args, timeout=120), 2, "bench_planner")
+    line = one_line_error(run_script("bench_planner", *args, timeout=HANG_S), 2, "bench_planner")
     assert needle in line
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
 def test_bench_script_refuses_cuda_without_a_gpu() -> None:
-    line = one_line_error(run_script("bench_planner", "--device", "cuda", timeout=120), 2, "bench_planner")
+    line = one_line_error(run_script("bench_planner", "--device", "cuda", timeout=HANG_S), 2, "bench_planner")
     assert "no CUDA device" in line
 
 
@@ -428,7 +428,7 @@ def test_the_build_for_each_cpu_kind_picks_its_path(march: str, path: str, tmp_p
     so = tmp_path / f"{march}.so"
     # -O0 last: the path is chosen by the preprocessor, and an unoptimized compile takes a fraction of the time.
     done = subprocess.run([ckernels.compiler(), *flags, f"-march={march}", "-O0", "-o", str(so), str(ckernels.SOURCE)],
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+                          capture_output=True, text=True, timeout=HANG_S)  # fmt: skip
     assert done.returncode == 0, done.stderr[-1000:]
     assert path.encode() + b"\0" in so.read_bytes(), f"{march}: the build does not name {path!r}"
 
@@ -442,7 +442,7 @@ def test_kernel_ab_times_two_builds_and_profiles_the_stages(tmp_path) -> None:
     changed.write_text(src.read_text().replace("1.383683062158525e-3f", "1.6e-3f", 1).replace("1.9875691500e-4f",
                                                                                              "2.5e-4f", 1))
     args = ["--rounds", "1", "--population", "8", "--horizon", "2", "--profile", src, src, changed]
-    run = subprocess.run([sys.executable, tool, *map(str, args)], capture_output=True, text=True, timeout=300)
+    run = subprocess.run([sys.executable, tool, *map(str, args)], capture_output=True, text=True, timeout=HANG_S)
     assert run.returncode == 0, run.stderr[-2000:]
     lines = run.stdout.splitlines()
     diffs = [float(line.rsplit(" ", 1)[1]) for line in lines if "max |reward - first's|" in line]
@@ -450,7 +450,7 @@ def test_kernel_ab_times_two_builds_and_profiles_the_stages(tmp_path) -> None:
     header = next(i for i, line in enumerate(lines) if "gru_input" in line)
     cycles = [float(x) for x in lines[header + 1].split()[1:]]
     assert len(cycles) == 4 + 3 + 1 and all(c > 0 for c in cycles), lines[header + 1]  # 3 head layers, their sum
-    bad = subprocess.run([sys.executable, tool, "no-such-rev"], capture_output=True, text=True, timeout=120)
+    bad = subprocess.run([sys.executable, tool, "no-such-rev"], capture_output=True, text=True, timeout=HANG_S)
     assert bad.returncode == 1 and "neither a file nor a git revision" in bad.stderr and "Traceback" not in bad.stderr
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import HANG_S
 from warm_python import run_python
 
 import planner
@@ -18,7 +19,7 @@ SCRIPT = ROOT / "scripts" / "race.py"
 
 
 def run(*args: str) -> subprocess.CompletedProcess:
-    return run_python([SCRIPT, *args], timeout=120, cwd=ROOT)
+    return run_python([SCRIPT, *args], timeout=HANG_S, cwd=ROOT)
 
 
 @pytest.fixture(scope="module")

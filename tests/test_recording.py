@@ -11,14 +11,13 @@ import json
 import signal
 import subprocess
 import sys
-import time
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT, one_line_error, run_script
+from conftest import HANG_S, ROOT, one_line_error, run_script
 
 import planner
 from planner.protocols import Rollout
@@ -178,7 +177,7 @@ def test_budget_skips_heavy_decisions_when_logging_is_dear(tmp_path: Path) -> No
 def test_rrd_verify_passes(cem_run: tuple[Path, dict[str, int], dict[str, dict]]) -> None:
     path = cem_run[0]
     done = subprocess.run([R.viewer_binary(), "rrd", "verify", str(path)], capture_output=True, text=True,
-                          timeout=60)
+                          timeout=HANG_S)
     assert done.returncode == 0, done.stderr[-2000:]
 
 
@@ -269,7 +268,7 @@ race.log_terrain("t", [[0, 1], [1, 0]], 0, 1); assert race.race_callback() is No
 assert "rerun" not in sys.modules, sorted(m for m in sys.modules if "rerun" in m)
 print("ok")
 """
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=HANG_S, cwd=ROOT)
     assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-2000:]
     assert list(tmp_path.iterdir()) == [], "off writes nothing"
 
@@ -304,16 +303,15 @@ finally:
 """
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=ROOT)
     try:
-        assert proc.stdout.readline().strip() == "ready"
-        time.sleep(0.3)
+        assert proc.stdout.readline().strip() == "ready"  # the event: 51 rows logged
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(30) == 128 + signal.SIGTERM
+        assert proc.wait(HANG_S) == 128 + signal.SIGTERM
     finally:
         if proc.poll() is None:
             proc.kill()
     path = tmp_path / "recording.rrd"
     done = subprocess.run([R.viewer_binary(), "rrd", "verify", str(path)], capture_output=True, text=True,
-                          timeout=60)
+                          timeout=HANG_S)
     assert done.returncode == 0, done.stderr[-2000:]
     assert read(path)["/env/reward"]["rows"] > 50
 
@@ -321,10 +319,10 @@ finally:
 def test_view_run_refuses_bad_input(tmp_path: Path) -> None:
     bad = tmp_path / "notes.rrd"
     bad.write_text("not a recording")
-    assert "not a rerun recording" in one_line_error(run_script("view_run", bad, timeout=60), 2, "view_run")
-    missing = one_line_error(run_script("view_run", tmp_path / "none.rrd", timeout=60), 2, "view_run")
+    assert "not a rerun recording" in one_line_error(run_script("view_run", bad, timeout=HANG_S), 2, "view_run")
+    missing = one_line_error(run_script("view_run", tmp_path / "none.rrd", timeout=HANG_S), 2, "view_run")
     assert "no such recording" in missing
-    assert "--size" in one_line_error(run_script("view_run", bad, "--size", "big", timeout=60), 2, "view_run")
+    assert "--size" in one_line_error(run_script("view_run", bad, "--size", "big", timeout=HANG_S), 2, "view_run")
 
 
 def test_screenshot_shows_the_run(tmp_path: Path) -> None:
@@ -332,7 +330,7 @@ def test_screenshot_shows_the_run(tmp_path: Path) -> None:
         pytest.skip("no Vulkan driver: apt-get install mesa-vulkan-drivers (CI installs it)")
     synthetic_run(tmp_path, decisions=4, iterations=2, every=2, population=12, elites=4)
     png = tmp_path / "shot.png"
-    done = run_script("view_run", tmp_path, "--screenshot", png, "--size", "960x540", timeout=240)
+    done = run_script("view_run", tmp_path, "--screenshot", png, "--size", "960x540", timeout=HANG_S)
     assert done.returncode == 0, done.stderr[-2000:]
     import matplotlib.image
 

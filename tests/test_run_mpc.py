@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 
 import pytest
-from conftest import one_line_error, run_script
+from conftest import HANG_S, one_line_error, run_script
 
 KEYS = {"task", "optimizer", "settings", "model", "seed", "returns", "mean", "stderr", "env_steps", "decisions",
         "ms_per_decision", "fallbacks"}
@@ -116,7 +116,7 @@ def test_predicted_reward_is_logged_every_decision(tmp_path: Path) -> None:
 def test_usage_errors(tmp_path: Path, args: list[str], needle: str) -> None:
     # argparse keeps the last value of a repeated flag, so ``args`` override the defaults before them.
     r = run_script("run_mpc", "--task", "cartpole-swingup", "--model", "sim", "--preset", "tiny",
-                   "--episode-steps", 16, "--rerun", "off", "--out", tmp_path / "o", *args, timeout=120)
+                   "--episode-steps", 16, "--rerun", "off", "--out", tmp_path / "o", *args, timeout=HANG_S)
     assert needle in one_line_error(r, 2, "run_mpc")
     assert not (tmp_path / "o" / "results.json").exists()
 

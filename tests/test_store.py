@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import HANG_S
 
 from data import store as store_mod
 from data.store import DatasetError, DatasetMeta, EpisodeStore, MetaMismatchError, load_episode
@@ -194,7 +195,7 @@ def test_writer_killed_mid_write_leaves_no_visible_file(tmp_path: Path) -> None:
         st.append(episode(200, 1))
         """
     )
-    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=HANG_S,
                          cwd=Path(__file__).parent)  # test_store importable from the tests' folder
     assert run.returncode == -signal.SIGKILL, run.stderr
     assert any(p.name.endswith(".tmp") for p in tmp_path.iterdir())  # it really died mid-write

@@ -7,11 +7,10 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, one_line_error, run_script
+from conftest import HANG_S, ROOT, fingerprint, one_line_error, run_script, wait_until
 
 from world_model import sweep
 from world_model.cli import UsageError
@@ -135,18 +134,16 @@ def test_killed_driver_rerun_skips_finished_runs_and_resumes_the_partial_one(tmp
            "--seed", "0", "1", "--out", str(out), "--", "--env-steps", "640", *AGENT]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     second = out / "cartpole-swingup" / "cem" / "s1"
-    deadline = time.monotonic() + 240
     try:  # the file event: seed 1's first checkpoint (seed 0 is finished by then)
-        while not (second / "latest.pt").exists():
-            assert proc.poll() is None and time.monotonic() < deadline, "the sweep ended before seed 1 trained"
-            time.sleep(0.05)
+        wait_until(lambda: (second / "latest.pt").exists(), "seed 1's first checkpoint", proc,
+                   progress=lambda: fingerprint(out))
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
     first = out / "cartpole-swingup" / "cem" / "s0"
     assert (first / "complete.json").exists() and not (second / "complete.json").exists()
     mark = (first / "complete.json").read_bytes()
-    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=HANG_S)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "cartpole-swingup/cem/s0: finished before, skipped" in r.stdout
     assert "cartpole-swingup/cem/s1: return" in r.stdout and "(resumed)" in r.stdout

@@ -8,11 +8,10 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, one_line_error, run_script
+from conftest import HANG_S, ROOT, fingerprint, one_line_error, run_script, wait_until
 
 from data.store import EpisodeStore
 
@@ -60,12 +59,12 @@ def test_resume_after_kill_matches_uninterrupted(whole: Path, tmp_path: Path) ->
     cmd = [sys.executable, str(ROOT / "scripts" / "train_agent.py"), *map(str, ARGS), "--env-steps", "800",
            "--out", str(out)]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while time.time() < deadline and not (out / "latest.pt").exists():  # killed after the first updates
-        time.sleep(0.05)
-    time.sleep(0.3)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    try:  # the event: the first checkpoint, after the first updates and before the last episode
+        wait_until(lambda: (out / "latest.pt").exists(), "the first checkpoint", proc,
+                   progress=lambda: fingerprint(out))
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
     partial = EpisodeStore.open(out / "data").num_episodes
     assert partial < 5
     r = run_script("train_agent", *ARGS, "--env-steps", 800, "--out", out, "--resume")
@@ -84,14 +83,16 @@ def test_sigint_exits_cleanly(tmp_path: Path) -> None:
     cmd = [sys.executable, str(ROOT / "scripts" / "train_agent.py"), *map(str, ARGS), "--env-steps", "8000",
            "--out", str(out)]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 120
-    while time.time() < deadline and not (out / "latest.pt").exists():
-        time.sleep(0.05)
-    t0 = time.time()
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=30)
+    try:
+        wait_until(lambda: (out / "latest.pt").exists(), "the first checkpoint", proc,
+                   progress=lambda: fingerprint(out))
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=HANG_S)  # a hang guard: that it stops is the question, not how fast
+    finally:
+        if proc.poll() is None:
+            proc.kill()
     assert proc.returncode == 130, err
-    assert time.time() - t0 < 15 and "Traceback" not in err
+    assert "Traceback" not in err
     n = EpisodeStore.open(out / "data").num_episodes
     assert run_script("train_agent", *ARGS, "--env-steps", 960, "--out", out, "--resume").returncode == 0
     assert EpisodeStore.open(out / "data").num_episodes == 6 >= n
@@ -136,7 +137,7 @@ def test_the_six_task_summary_ships_seed_0s_weights_and_names_the_grid_flags(who
     tool = ROOT / "benchmarks" / "six-tasks" / "summarize_six.py"
     models = tmp_path / "models"
     r = subprocess.run([sys.executable, str(tool), "--runs", str(runs), "--out", str(out), "--models", str(models)],
-                       capture_output=True, text=True, timeout=300, cwd=ROOT)  # fmt: skip
+                       capture_output=True, text=True, timeout=HANG_S, cwd=ROOT)  # fmt: skip
     assert r.returncode == 0, r.stderr[-2000:]
     shipped = models / "cartpole-swingup" / "latest.pt"
     assert not (out / "models").exists()
@@ -156,7 +157,7 @@ def test_the_six_task_summary_ships_seed_0s_weights_and_names_the_grid_flags(who
     # grid's flags, and the shipped weights stay as they are.
     before = shipped.read_bytes()
     r = subprocess.run([sys.executable, str(tool), "--runs", str(tmp_path / "new-runs"), "--out", str(out),
-                        "--models", str(models)], capture_output=True, text=True, timeout=300, cwd=ROOT)  # fmt: skip
+                        "--models", str(models)], capture_output=True, text=True, timeout=HANG_S, cwd=ROOT)  # fmt: skip
     assert r.returncode == 0, r.stderr[-2000:]
     again = json.loads((out / "summary.json").read_text())
     assert again["rows"] == summary["rows"] and again["train_flags"] == flags, again

@@ -7,11 +7,11 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 import torch
+from conftest import HANG_S, fingerprint, wait_until
 from warm_python import run_python
 
 from data.collect import episode_seeds, random_policy, run_episode
@@ -37,7 +37,7 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return collect(tmp_path_factory.mktemp("cartpole"), "cartpole-swingup", 4)
 
 
-def run(*args: object, timeout: float = 120) -> subprocess.CompletedProcess:
+def run(*args: object, timeout: float = HANG_S) -> subprocess.CompletedProcess:
     env = {**os.environ, "MUJOCO_GL": "egl"}
     return run_python([SCRIPT, *args], timeout=timeout, env=env, cwd=ROOT)
 
@@ -108,16 +108,12 @@ def test_sigint_saves_a_checkpoint_and_resumes(data: Path, tmp_path: Path) -> No
            "--eval-every", "1", "--checkpoint-every", "100000", *TINY]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
     try:
-        deadline = time.monotonic() + 60
-        while not (out / "metrics.jsonl").exists() or len(metrics(out)) < 3:
-            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
-            time.sleep(0.1)
-        sent = time.monotonic()
+        wait_until(lambda: (out / "metrics.jsonl").exists() and len(metrics(out)) >= 3, "three validations", proc,
+                   progress=lambda: fingerprint(out))
         proc.send_signal(signal.SIGINT)
-        stdout, stderr = proc.communicate(timeout=20)
+        stdout, stderr = proc.communicate(timeout=HANG_S)  # a hang guard, not a speed limit
     finally:
         proc.kill()
-    assert time.monotonic() - sent < 10
     assert proc.returncode == 130, stderr
     step = weights(out)["step"]
     assert step >= 3 and "--resume" in stdout
