@@ -456,3 +456,56 @@ def env_errors() -> Iterator[None]:
         raise RunError(str(e)) from None
     except ValueError as e:
         raise UsageError(str(e)) from None
+
+
+# run-mpc's and policy-search's shared start: what world the flags name, checked, loaded and built.
+
+
+def check_model_flags(model: str, task: str | None, action_repeat: int | None) -> None:
+    """``--model sim`` needs ``--task``; a trained model fixes its action repeat, so ``--action-repeat`` is sim's."""
+    if model == "sim" and task is None:
+        raise UsageError("--task is required with --model sim")
+    if model != "sim" and action_repeat is not None:
+        raise UsageError("--action-repeat applies to --model sim only; a trained model fixes its repeat")
+
+
+def load_planning_model(model: str, device: str = "cpu") -> tuple[Any, Any, dict[str, Any]]:
+    """``--model``: the trained RSSM (eval mode, on ``device``), its TaskSpec and its checkpoint's ``extra`` (the run's
+    preset, planning budget and dataset), or ``(None, None, {})`` for 'sim'. A missing or damaged checkpoint is
+    refused as ``checkpoint_error`` sorts it; ``--device cuda`` where there is no CUDA device is a usage error."""
+    import torch
+
+    if device == "cuda" and not torch.cuda.is_available():
+        raise UsageError("--device cuda: no CUDA device is available here; use --device cpu")
+    if model == "sim":
+        return None, None, {}
+    from world_model.learned.checkpoint import CheckpointError, load_run
+
+    try:
+        return load_run(model, device=device)
+    except CheckpointError as e:
+        raise checkpoint_error(e, model) from None
+
+
+def planning_env(task: str | None, spec: Any, model: str, *, seed: int, episode_steps: int,
+                 action_repeat: int | None = None) -> Any:  # fmt: skip
+    """The real environment of ``task`` (None: the trained model's). With a model's ``spec`` (None for sim) it has
+    the model's action repeat and observation kind, and one whose task or observations differ from what the model
+    (``--model model``) was trained on is refused; sim takes ``action_repeat`` (None: the task's default)."""
+    repeat = spec.action_repeat if spec is not None else action_repeat
+    env = build_env(task if task is not None else spec.task, seed=seed, action_repeat=repeat,
+                    pixels=spec is not None and spec.obs_kind == "pixels", episode_steps=episode_steps)  # fmt: skip
+    if spec is not None and (spec.task != env.task or tuple(spec.obs_shape) != tuple(env.obs_shape)):
+        raise UsageError(f"--model {model} was trained on {spec.task} with observations {list(spec.obs_shape)}, "
+                         f"but --task {env.task} gives {list(env.obs_shape)}")  # fmt: skip
+    return env
+
+
+def planning_results(env: Any, optimizer: str, settings: dict[str, Any], model: str, seed: int,
+                     episode_steps: int) -> dict[str, Any]:  # fmt: skip
+    """results.json's keys that run-mpc and policy-search share, before the first episode (each adds its own)."""
+    return {
+        "task": env.task, "optimizer": optimizer, "settings": settings, "model": model, "seed": seed,
+        "action_repeat": env.action_repeat, "episode_steps": episode_steps,
+        "returns": [], "mean": None, "stderr": None, "env_steps": 0, "decisions": 0, "ms_per_decision": None,
+    }  # fmt: skip

@@ -16,23 +16,15 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 import sys
 from pathlib import Path
 
 from data import atomic
 from data.envs import PLANET_TASKS as TASKS
+from world_model.bench.tables import fmt, mean_se
 
 SEEDS = (0, 1, 2)
 FIELDS = ("final", "eval_100k", "train_return", "openloop_mse")
-
-
-def mean_se(values: list[float]) -> tuple[float | None, float | None]:
-    if not values:
-        return None, None
-    m = sum(values) / len(values)
-    se = math.sqrt(sum((v - m) ** 2 for v in values) / (len(values) - 1) / len(values)) if len(values) > 1 else None
-    return m, se
 
 
 def column_mean(rows: list[dict[str, str]], name: str, from_steps: int) -> float | None:
@@ -70,12 +62,6 @@ def compare(attempts: list[Path], from_steps: int) -> dict:
         six = None if missing else sum(t["final"] for t in tasks.values()) / len(TASKS)  # complete attempts only
         out["attempts"][attempt.name] = {"tasks": tasks, "missing": missing, "six_task_mean_final": six}
     return out
-
-
-def fmt(m: float | None, se: float | None, digits: int = 1) -> str:
-    if m is None:
-        return "—"
-    return f"{m:.{digits}f} ± {se:.{digits}f}" if se is not None else f"{m:.{digits}f}"
 
 
 def markdown(result: dict) -> str:

@@ -21,31 +21,16 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 from pathlib import Path
 
 from data.envs import PLANET_TASKS
+from world_model.bench.tables import fmt, mean_se
 
 SEEDS = (0, 1, 2)
 #: DreamerV3 with proprio inputs at 100k env steps (REFERENCE.md): the targets.
 DREAMERV3 = {"cartpole-swingup": 528, "reacher-easy": 693, "cheetah-run": 283, "finger-spin": 766,
              "ball_in_cup-catch": 730, "walker-walk": 475}  # fmt: skip
 MEAN_TARGET = 650.0
-
-
-def mean_se(values: list[float]) -> tuple[float | None, float | None]:
-    if not values:
-        return None, None
-    m = sum(values) / len(values)
-    if len(values) < 2:
-        return m, None
-    return m, math.sqrt(sum((v - m) ** 2 for v in values) / (len(values) - 1) / len(values))
-
-
-def fmt(m: float | None, se: float | None) -> str:
-    if m is None:
-        return "—"
-    return f"{m:.1f} ± {se:.1f}" if se is not None else f"{m:.1f}"
 
 
 def read_curve(path: Path) -> list[dict[str, str]]:

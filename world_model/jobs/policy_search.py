@@ -73,10 +73,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if not (0.0 < args.discount <= 1.0):
         raise UsageError(f"--discount must be in (0, 1], got {args.discount}")
-    if args.model == "sim" and args.task is None:
-        raise UsageError("--task is required with --model sim")
-    if args.model != "sim" and args.action_repeat is not None:
-        raise UsageError("--action-repeat applies to --model sim only; a trained model fixes its repeat")
+    _cli.check_model_flags(args.model, args.task, args.action_repeat)
     if args.model == "sim" and args.data is not None:
         raise UsageError("--data applies to a trained model only")
     if args.hidden is not None and args.policy != "mlp":
@@ -142,27 +139,20 @@ class Search:
     data: Path | None
     repeat: int
     horizon: int
-    base: int
 
 
 def build_search(args: argparse.Namespace) -> Search:
     """The environment, the policy and Û(θ)'s evaluator for these flags (the model loaded from its folder)."""
     from planner.policies import make_policy
 
-    model = spec = data = store = None
-    if args.model != "sim":
-        from world_model.learned.checkpoint import CheckpointError, load_model, read_checkpoint
-
-        try:
-            model, spec = load_model(args.model)
-            named = read_checkpoint(args.model).get("extra", {}).get("data")
-        except CheckpointError as e:
-            raise _cli.checkpoint_error(e, args.model) from None
-        if spec.obs_kind != "proprio":
-            raise UsageError(f"--model {args.model} observes pixels; policy search needs a proprio model")
-        if args.task is not None and args.task != spec.task:
-            raise UsageError(f"--model {args.model} was trained on {spec.task}, not --task {args.task}")
-        args.task = spec.task
+    model, spec, trained = _cli.load_planning_model(args.model)
+    if spec is not None and spec.obs_kind != "proprio":
+        raise UsageError(f"--model {args.model} observes pixels; policy search needs a proprio model")
+    env = _cli.planning_env(args.task, spec, args.model, seed=args.seed, episode_steps=args.episode_steps,
+                            action_repeat=args.action_repeat)  # fmt: skip
+    data = store = None
+    if spec is not None:
+        named = trained.get("data")
         if args.data is not None and not args.data.is_dir():
             what = "is a file, expected a dataset folder" if args.data.exists() else "no such dataset folder"
             raise UsageError(f"--data {args.data}: {what}")
@@ -171,12 +161,7 @@ def build_search(args: argparse.Namespace) -> Search:
         if data is None:
             raise UsageError(f"--data: no dataset for --model {args.model} (it names {named!r}); pass --data DIR")
         store = _open_data(Path(data), spec, args.model)
-    repeat = spec.action_repeat if spec is not None else args.action_repeat  # None: PlaNet's default
-    env = _cli.build_env(args.task, seed=args.seed, action_repeat=repeat, episode_steps=args.episode_steps)
     repeat = env.action_repeat
-    if spec is not None and tuple(spec.obs_shape) != tuple(env.obs_shape):
-        raise UsageError(f"--model {args.model} expects observations {list(spec.obs_shape)}, "
-                         f"{env.task} gives {list(env.obs_shape)}")  # fmt: skip
     horizon = args.horizon or env.max_decisions
     base = args.seed * 10_007
 
@@ -203,8 +188,7 @@ def build_search(args: argparse.Namespace) -> Search:
 
         beliefs, starts_info = _latent_starts(model, store, args.rollouts, base + 300_000)
         evaluator = LatentPolicyEvaluator(model, policy, beliefs, horizon, discount=args.discount, seed=args.seed)
-    return Search(env, policy, evaluator, starts_info, Path(data) if data is not None else None, repeat, horizon,
-                  base)
+    return Search(env, policy, evaluator, starts_info, Path(data) if data is not None else None, repeat, horizon)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -216,12 +200,13 @@ def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
     from planner.search import optimize
+    from world_model.agents.episodes import episode_seed
     from world_model.policy_files import save_policy
 
     torch.set_num_threads(args.threads)
     options = optimizer_options(args)
     search = build_search(args)
-    env, policy, repeat, horizon, base = search.env, search.policy, search.repeat, search.horizon, search.base
+    env, policy, repeat, horizon = search.env, search.policy, search.repeat, search.horizon
     opt = build_optimizer(args, policy.dim, options)
     options = dict(opt.options)
     evaluator: Any = search.evaluator
@@ -246,12 +231,8 @@ def main(argv: list[str] | None = None) -> int:
                 "discount": args.discount, "bound": args.bound, "starts": search.starts_info, **options}  # fmt: skip
     if search.data is not None:
         settings["data"] = str(search.data)
-    results: dict[str, Any] = {
-        "task": env.task, "optimizer": args.optimizer, "settings": settings, "model": args.model, "seed": args.seed,
-        "action_repeat": repeat, "episode_steps": args.episode_steps,
-        "returns": [], "mean": None, "stderr": None, "env_steps": 0, "decisions": 0, "ms_per_decision": None,
-        "history": [], "search": None,
-    }  # fmt: skip
+    results = _cli.planning_results(env, args.optimizer, settings, args.model, args.seed, args.episode_steps)
+    results.update(history=[], search=None)
 
     rec = _open_recording(args, out)
     history: list[dict[str, float]] = results["history"]
@@ -295,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
         # The real environment, on the episodes run-mpc uses for the same seed.
         ms: list[float] = []
         for episode in range(args.episodes):
-            obs, ret, done = env.reset(seed=base + episode), 0.0, False
+            obs, ret, done = env.reset(seed=episode_seed(args.seed, episode)), 0.0, False
             while not done:
                 t0 = time.perf_counter()
                 action = policy.act_one(theta, obs).numpy()

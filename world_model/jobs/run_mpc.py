@@ -77,10 +77,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     particles_given, args.particles = args.particles is not None, args.particles or 1
     if not (math.isfinite(args.noise) and args.noise >= 0):
         raise UsageError(f"--noise must be a finite number >= 0, got {args.noise}")
-    if args.model != "sim" and args.action_repeat is not None:
-        raise UsageError("--action-repeat applies to --model sim only; a trained model fixes its repeat")
-    if args.model == "sim" and args.task is None:
-        raise UsageError("--task is required with --model sim")
+    _cli.check_model_flags(args.model, args.task, args.action_repeat)
     for flag, given in (("--value", args.value), ("--actor", args.actor)):
         if args.model == "sim" and given is not None:
             raise UsageError(f"{flag} {given} applies to a trained model only; the simulator has no such head")
@@ -141,134 +138,99 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError(f"--video {args.video}: expected a .gif path (animated GIF is the format written)")
         _cli.check_out(args.video.parent, "--video", args.video)
 
-    import numpy as np
     import torch
     from tqdm import tqdm
 
+    from world_model.agents.episodes import EpisodeConfig, EpisodeProgress, play_episodes
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    if args.device == "cuda" and not torch.cuda.is_available():
-        raise UsageError("--device cuda: no CUDA device is available here; use --device cpu")
-    model = spec = trained = None
-    if args.model != "sim":
-        from world_model.learned.checkpoint import CheckpointError, load_run
-
-        try:
-            model, spec, trained = load_run(args.model, expect_task=None, device=args.device)
-        except CheckpointError as e:
-            raise _cli.checkpoint_error(e, args.model) from None
-        if args.task is None:
-            args.task = spec.task
-    repeat = spec.action_repeat if spec is not None else args.action_repeat  # None: PlaNet's default
-    env = _cli.build_env(args.task, seed=args.seed, action_repeat=repeat,
-                         pixels=spec is not None and spec.obs_kind == "pixels", episode_steps=args.episode_steps)
-    repeat = env.action_repeat
-    if spec is not None and (spec.task != env.task or tuple(spec.obs_shape) != tuple(env.obs_shape)):
-        raise UsageError(
-            f"--model {args.model} was trained on {spec.task} with observations {list(spec.obs_shape)}, "
-            f"but --task {env.task} gives {list(env.obs_shape)}"
-        )
+    model, spec, trained = _cli.load_planning_model(args.model, args.device)
+    env = _cli.planning_env(args.task, spec, args.model, seed=args.seed, episode_steps=args.episode_steps,
+                            action_repeat=args.action_repeat)  # fmt: skip
     mpc, settings = build_planner(args, tuple(env.action_shape), env.action_low, env.action_high, trained)
-    if model is not None and model.value_head is None and args.value is not None:
-        raise UsageError(f"--value {args.value}: the model in {args.model} has no value head "
-                         "(trained without --value on)")
-    if model is not None and model.actor_head is None and args.actor is not None:
-        raise UsageError(f"--actor {args.actor}: the model in {args.model} has no actor head "
-                         "(trained without --actor on)")
-    if model is not None and model.actor_head is not None and args.actor != "off" and args.policy_prior is not None:
-        raise UsageError(f"--policy-prior {args.policy_prior}: the model's actor plans as the prior already; "
-                         "add --actor off to use this policy instead")
-    if model is not None and model.value_head is not None:
-        settings["value"] = args.value != "off"
-    if model is not None and model.actor_head is not None:
-        settings["actor"] = args.actor != "off"
-
-    from world_model.agents.agent import LatentAgent, SimulatorAgent
-
-    # --threads bounds MuJoCo's rollout threads too (default 2 when torch picks its own count).
-    agent = (SimulatorAgent(env, mpc, repeat, nthread=args.threads or 2) if model is None
-             else LatentAgent(model, mpc, particles=args.particles, seed=args.seed, value=args.value != "off",
-                               actor=args.actor != "off"))
-    rollout_threads = agent.evaluator.nthread if model is None else None
-    if args.policy is not None or args.policy_prior is not None:
-        from world_model.agents.policy_eval import apply_policy_flags
-
-        flag = "--policy" if args.policy is not None else "--policy-prior"
-        try:
-            agent, mpc = apply_policy_flags(agent, mpc, env, model, policy_file=args.policy,
-                                            prior_file=args.policy_prior, seed=args.seed)  # fmt: skip
-        except ValueError as e:
-            raise UsageError(f"{flag}: {e}") from None
-        if args.policy is not None:  # record only what was used: the policy, no planner settings
-            settings = {"policy": str(args.policy)}
-            args.optimizer = "policy"
-        else:
-            settings["policy_prior"] = str(args.policy_prior)
+    settings.update(model_heads(args, model))
+    agent, mpc, settings = build_agent(args, env, model, mpc, settings)
+    optimizer = "policy" if args.policy is not None else args.optimizer
     out = _cli.prepare_out(out, markers=(RESULTS,))  # only now: every input above is checked
     _cli.unmark_complete(out)
-    results: dict[str, Any] = {
-        "task": env.task, "optimizer": args.optimizer, "settings": settings, "model": args.model, "seed": args.seed,
-        "action_repeat": repeat, "episode_steps": args.episode_steps,
-        "returns": [], "mean": None, "stderr": None, "env_steps": 0, "decisions": 0, "ms_per_decision": None,
-        "fallbacks": [], "threads": args.threads,
-    }
-    if rollout_threads is not None and args.policy is None:
-        results["rollout_threads"] = rollout_threads
-    plan_ms: list[float] = []
-    total = args.episodes * env.max_decisions
+    results = _cli.planning_results(env, optimizer, settings, args.model, args.seed, args.episode_steps)
+    results.update(fallbacks=[], threads=args.threads)
+    if model is None and args.policy is None:
+        results["rollout_threads"] = agent.evaluator.nthread
+    config = EpisodeConfig(episodes=args.episodes, seed=args.seed, video=args.video, video_size=args.video_size)
     rec = _recording.recording_from_args(args, out, "run_mpc", layout="mpc")
-    elites = settings.get("elites")
     try:
-        with rec, tqdm(total=total, unit="dec", desc=f"{env.task} {args.optimizer}", dynamic_ncols=True) as bar:
-            for episode in range(args.episodes):
-                agent.reset()
-                obs = env.reset(seed=args.seed * 10_007 + episode)
-                ret, done, fallbacks = 0.0, False, 0
-                frames = [env.render(args.video_size)] if args.video is not None and episode == 0 else None
-                while not done:
-                    decision, env_step = results["decisions"], results["env_steps"]
-                    action = agent(obs, callback=rec.plan_callback(decision, env_step, elites=elites))
-                    plan = mpc.last_plan
-                    plan_ms.append(plan.time_ms)
-                    evaluator = agent.evaluator  # None for a fixed policy
-                    if evaluator is not None:
-                        if rec.heavy(decision):
-                            rec.log_imagined(decision, env_step, evaluator.rollout, plan=plan.solution)
-                        if rec.enabled:
-                            rec.log_executed_prediction(decision, env_step, evaluator.rollout, plan.solution)
-                    if plan.fallback is not None and bool(plan.fallback.any()):
-                        fallbacks += 1
-                        rec.log_fallback(decision, env_step)
-                    obs, reward, done = env.step(action)
-                    ret += reward
-                    if frames is not None:
-                        frames.append(env.render(args.video_size))
-                    rec.log_env(decision, env_step, action=action, reward=reward, episode_return=ret,
-                                frame=lambda: env.render(64))
-                    results["decisions"] += 1
-                    results["env_steps"] += repeat
-                    bar.update(1)
-                    bar.set_postfix(ep=episode, env_step=results["env_steps"], ret=f"{ret:.1f}",
-                                    plan_ms=f"{plan_ms[-1]:.0f}", fallbacks=sum(results["fallbacks"]) + fallbacks)
-                if frames is not None:
-                    from world_model.video import write_gif
+        with rec, tqdm(total=args.episodes * env.max_decisions, unit="dec", desc=f"{env.task} {optimizer}",
+                       dynamic_ncols=True) as bar:  # fmt: skip
 
-                    fps = 1.0 / (env.dm_env.control_timestep() * repeat)  # real time: one frame per decision
-                    args.video.parent.mkdir(parents=True, exist_ok=True)
-                    results["video"] = {"path": str(args.video), **write_gif(args.video, frames, fps)}
-                    frames = None
-                rec.log_eval(results["env_steps"], ret, name="episode_return")
-                results["returns"].append(ret)
-                results["fallbacks"].append(fallbacks)
-                results.update(_cli.episode_summary(results["returns"]), ms_per_decision=float(np.mean(plan_ms)))
+            def on_decision(p: EpisodeProgress) -> None:
+                bar.update(1)
+                bar.set_postfix(ep=p.episode, env_step=p.env_steps, ret=f"{p.episode_return:.1f}",
+                                plan_ms=f"{p.plan_ms[-1]:.0f}", fallbacks=sum(p.fallbacks) + p.episode_fallbacks)
+
+            def on_episode(p: EpisodeProgress) -> None:  # results.json after every episode
+                if p.video is not None:
+                    results["video"] = p.video
+                results.update(returns=list(p.returns), fallbacks=list(p.fallbacks), decisions=p.decisions,
+                               env_steps=p.env_steps, **_cli.episode_summary(p.returns),
+                               ms_per_decision=p.ms_per_decision)  # fmt: skip
                 _cli.atomic_write_json(out / RESULTS, results)
+
+            play_episodes(agent, mpc, env, config, recorder=rec, elites=settings.get("elites"),
+                          on_decision=on_decision, on_episode=on_episode)  # fmt: skip
     finally:
         agent.close()
     print(
-        f"{env.task} {args.optimizer} model={args.model}: return {results['mean']:.1f} ± {results['stderr'] or 0:.1f} "
+        f"{env.task} {optimizer} model={args.model}: return {results['mean']:.1f} ± {results['stderr'] or 0:.1f} "
         f"over {args.episodes} episodes, {results['ms_per_decision']:.0f} ms/decision -> {out / RESULTS}"
     )
     _cli.mark_complete(out, "run-mpc", results["mean"], episodes=len(results["returns"]))
     return 0
 
+
+def model_heads(args: argparse.Namespace, model: Any) -> dict[str, bool]:
+    """``--value`` / ``--actor`` against a trained model's heads (a flag for a head it lacks is refused, and
+    ``--policy-prior`` with its actor planning as the prior); the settings in force for the heads it has."""
+    if model is None:
+        return {}
+    if model.value_head is None and args.value is not None:
+        raise UsageError(f"--value {args.value}: the model in {args.model} has no value head "
+                         "(trained without --value on)")
+    if model.actor_head is None and args.actor is not None:
+        raise UsageError(f"--actor {args.actor}: the model in {args.model} has no actor head "
+                         "(trained without --actor on)")
+    if model.actor_head is not None and args.actor != "off" and args.policy_prior is not None:
+        raise UsageError(f"--policy-prior {args.policy_prior}: the model's actor plans as the prior already; "
+                         "add --actor off to use this policy instead")
+    heads = {}
+    if model.value_head is not None:
+        heads["value"] = args.value != "off"
+    if model.actor_head is not None:
+        heads["actor"] = args.actor != "off"
+    return heads
+
+
+def build_agent(args: argparse.Namespace, env: Any, model: Any, mpc: Any,
+                settings: dict[str, Any]) -> tuple[Any, Any, dict[str, Any]]:  # fmt: skip
+    """The agent that acts (planning through ``model``, or MuJoCo when None; ``--policy``: the policy instead),
+    the controller that holds its plans, and the settings in force (``--policy``: the policy's file alone)."""
+    from world_model.agents.agent import LatentAgent, SimulatorAgent
+
+    # --threads bounds MuJoCo's rollout threads too (default 2 when torch picks its own count).
+    agent = (SimulatorAgent(env, mpc, env.action_repeat, nthread=args.threads or 2) if model is None
+             else LatentAgent(model, mpc, particles=args.particles, seed=args.seed, value=args.value != "off",
+                               actor=args.actor != "off"))  # fmt: skip
+    if args.policy is None and args.policy_prior is None:
+        return agent, mpc, settings
+    from world_model.agents.policy_eval import apply_policy_flags
+
+    flag = "--policy" if args.policy is not None else "--policy-prior"
+    try:
+        agent, mpc = apply_policy_flags(agent, mpc, env, model, policy_file=args.policy,
+                                        prior_file=args.policy_prior, seed=args.seed)  # fmt: skip
+    except ValueError as e:
+        raise UsageError(f"{flag}: {e}") from None
+    if args.policy is not None:  # record only what was used: the policy, no planner settings
+        return agent, mpc, {"policy": str(args.policy)}
+    return agent, mpc, {**settings, "policy_prior": str(args.policy_prior)}

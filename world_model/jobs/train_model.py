@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import os
 import time
 from pathlib import Path
 from typing import Any
@@ -29,7 +27,6 @@ from world_model.cli import (
     RunError,
     StopFlag,
     UsageError,
-    atomic_write_text,
     nonnegative_int,
     positive_int,
     prepare_out,
@@ -37,11 +34,6 @@ from world_model.cli import (
 from world_model.presets import PRESET_NAMES
 
 METRICS = "metrics.jsonl"
-
-
-# What train_model's checkpoints carry in ``extra`` to be resumed.
-RUN_KEYS = ("preset", "seed", "device", "block", "reward_const", "train_episodes", "val_episodes", "val_batches",
-            "skipped")
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -99,37 +91,6 @@ def open_store(path: Path) -> Any:
     return store
 
 
-def split(indices: list[int], val_fraction: float) -> tuple[list[int], list[int]]:
-    """(train, validation) episode indices: the last ``val_fraction`` (at least one, never all) held out."""
-    n_val = min(max(1, round(val_fraction * len(indices))), len(indices) - 1)
-    return indices[:-n_val], indices[-n_val:]
-
-
-def read_metrics(path: Path) -> list[dict[str, Any]]:
-    if not path.exists():
-        return []
-    records = []
-    for line in path.read_text().splitlines():
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            break  # a line cut by a crash ends the usable log
-    return records
-
-
-def truncate_metrics(path: Path, step: int) -> None:
-    """Keep only the records up to ``step`` (those a resumed run will not write again)."""
-    kept = [r for r in read_metrics(path) if int(r.get("step", 0)) <= step]
-    atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in kept))
-
-
-def append_metrics(path: Path, record: dict[str, Any]) -> None:
-    with open(path, "a") as f:
-        f.write(json.dumps(record) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-
-
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     _cli.check_out(args.out)
@@ -148,28 +109,14 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
-    """Everything after the arguments and folders are checked."""
-
-    import numpy as np
+    """Everything after the arguments and folders are checked: the flags into a ``FitState`` (new, or the run in
+    OUT, whose settings a flag may not change) and ``world_model.learned.fit.fit``."""
     import torch
     from tqdm import tqdm
 
-    from data.sampler import SequenceSampler
-    from world_model.learned.checkpoint import (
-        CheckpointError,
-        capture_rng,
-        check_spec,
-        read_checkpoint,
-        save_checkpoint,
-        spec_of,
-    )
-    from world_model.learned.training import (
-        BlockSeededBatches,
-        NonFiniteLossError,
-        evaluate,
-        train,
-    )
-    from world_model.learned.training_run import new_run, resume_run
+    from world_model.learned.checkpoint import CheckpointError, check_spec, read_checkpoint, spec_of
+    from world_model.learned.fit import RUN_KEYS, FitConfig, FitState, fit
+    from world_model.learned.training import NonFiniteLossError
     from world_model.presets import PRESETS
 
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -190,78 +137,45 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
             check_spec(saved_spec, ckpt, spec.task, spec.obs_shape)
         except CheckpointError as e:
             raise UsageError(f"--data {args.data} does not fit the run in {out}: {e}") from None
-
+    schedule = FitConfig(args.steps, args.eval_every, args.checkpoint_every, args.val_fraction, args.val_batches,
+                         0 if args.seed is None else args.seed)  # fmt: skip
     if payload is None:
         preset = args.preset or "cpu"
-        seed = 0 if args.seed is None else args.seed
         config = _cli.train_config_from_args(args, PRESETS[preset].train)
-        train_idx, val_idx = split(store.indices(), args.val_fraction)
-        episodes = [store.load(i) for i in train_idx]
-        reward_const = float(np.concatenate([ep["reward"] for ep in episodes]).mean())
-        observations = [ep["obs"] for ep in episodes] if spec.obs_kind == "proprio" else []
         model_config = _cli.model_config_from_args(args, PRESETS[preset].model)
-        run = new_run(model_config, config, spec, seed, device, observations)
-        del episodes, observations
-        start, skipped, block, val_count = 0, 0, args.checkpoint_every, args.val_batches
-        truncate_metrics(out / METRICS, 0)
+        state = FitState.new(store, model_config, config, schedule, device)
     else:
         extra = payload["extra"]
         lacking = [k for k in RUN_KEYS if k not in extra]
         if lacking:  # e.g. train_agent's checkpoint: a model, but not a train_model run to continue
             raise UsageError(f"--out {out}: latest.pt was not written by train_model (it lacks {', '.join(lacking)}); "
                              "train into a new --out")
-        preset, seed = extra["preset"], extra["seed"]
+        preset = extra["preset"]
         _cli.refuse_changed("--preset", args.preset, preset, out)
-        _cli.refuse_changed("--seed", args.seed, seed, out)
+        _cli.refuse_changed("--seed", args.seed, extra["seed"], out)
         if extra["device"] != args.device:
             raise UsageError(f"--device {args.device}: the run in {out} trained on {extra['device']}; resume there")
-        train_idx, val_idx = extra["train_episodes"], extra["val_episodes"]
-        missing = sorted(set(train_idx + val_idx) - set(store.indices()))
+        missing = sorted(set(extra["train_episodes"] + extra["val_episodes"]) - set(store.indices()))
         if missing:
             raise UsageError(f"--data {args.data} lacks episodes {missing[:5]} the run in {out} was trained on")
-        run = resume_run(payload, ckpt, device, lambda c: _cli.train_config_from_args(args, c, resumed_from=out))
-        _cli.model_config_from_args(args, run.model_config, resumed_from=out)
-        config = run.config
-        start, skipped, block, reward_const = run.step, extra["skipped"], extra["block"], extra["reward_const"]
-        val_count = extra["val_batches"]  # the run's own validation set, whatever --val-batches says now
-        truncate_metrics(out / METRICS, start)
+        state = FitState.resumed(payload, ckpt, device,
+                                 lambda c: _cli.train_config_from_args(args, c, resumed_from=out))  # fmt: skip
+        _cli.model_config_from_args(args, state.run.model_config, resumed_from=out)
         del payload
-
-    model, model_config, optimizer, generator = run.model, run.model_config, run.optimizer, run.generator
     if args.on_nonfinite is not None:  # how to react, not what is learned: a resumed run may change it
-        config = dataclasses.replace(config, on_nonfinite=args.on_nonfinite)
+        state.run.config = dataclasses.replace(state.run.config, on_nonfinite=args.on_nonfinite)
+    config = state.run.config
     H = config.openloop_horizon
     if config.length <= H:
         raise UsageError(f"--length {config.length} (preset {preset}): sequences must be longer than the {H} "
                          f"open-loop validation steps; give at least {H + 1}")
-    try:
-        sampler = SequenceSampler(store, config.batch, config.length, seed=seed, episodes=train_idx)
-        val_sampler = SequenceSampler(store, config.batch, config.length, seed=seed + 1, episodes=val_idx)
-    except ValueError as e:
-        raise UsageError(f"--data {args.data}: {e}") from None
-    val_batches = [val_sampler.sample() for _ in range(val_count)]
-    batches = BlockSeededBatches(sampler, seed, block, start=start)
-    extra = {
-        "preset": preset, "seed": seed, "device": args.device, "block": block, "reward_const": reward_const,
-        "train_episodes": list(train_idx), "val_episodes": list(val_idx), "val_batches": val_count,
-        "data": str(args.data),
-    }  # fmt: skip
-    saved = {"step": start if ckpt.exists() else None}
-
-    def save(step: int, skipped: int) -> None:
-        save_checkpoint(
-            ckpt, model, model_config, spec, step=step, train_config=config, optimizer=optimizer,
-            rng=capture_rng({"train": generator}), extra={**extra, "skipped": skipped},
-        )  # fmt: skip
-        saved["step"] = step
-
+    start = state.step
     if start >= args.steps:
         print(f"{out} is already at step {start} >= --steps {args.steps}; nothing to do")
         return 0
     last_metrics: dict[str, Any] = {}
 
     def on_metrics(step: int, record: dict[str, Any]) -> None:
-        append_metrics(out / METRICS, record)
         rec.log_train(step, {k: float(v) for k, v in record.items() if k != "step"})
         last_metrics.update(record)
         bar.write(
@@ -287,20 +201,16 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
     rec = _recording.recording_from_args(args, out, "train_model", layout="train")
     with rec, StopFlag() as stop, tqdm(total=args.steps, initial=start, unit="step", dynamic_ncols=True) as bar:
         try:
-            result = train(
-                model, optimizer, batches, config, steps=args.steps, start_step=start, generator=generator,
-                eval_every=args.eval_every, evaluate_fn=lambda: evaluate(model, val_batches, reward_const, config),
-                checkpoint_every=args.checkpoint_every, save=save, on_metrics=on_metrics, on_step=on_step,
-                should_stop=stop, skipped=skipped,
-            )  # fmt: skip
+            result = fit(store, out, state, schedule, preset=preset, device=device, data=str(args.data),
+                         should_stop=stop, on_metrics=on_metrics, on_step=on_step)  # fmt: skip
+        except ValueError as e:
+            raise UsageError(f"--data {args.data}: {e}") from None
         except NonFiniteLossError as e:
-            kept = f"kept the last good checkpoint {ckpt} (step {saved['step']})" if saved["step"] is not None else (
-                "no checkpoint had been written yet")  # fmt: skip
+            kept = (f"kept the last good checkpoint {ckpt} (step {read_checkpoint(ckpt)['step']})" if ckpt.exists()
+                    else "no checkpoint had been written yet")  # fmt: skip
             raise RunError(f"{e}; stopped, {kept}; check the data for absurd values, or resume with "
                            f"--on-nonfinite skip") from None
     if result.stopped:
-        if saved["step"] != result.step:
-            save(result.step, result.skipped)
         print(f"interrupted at step {result.step}; checkpoint {ckpt}; continue with --resume", flush=True)
         return 130
     if last_metrics:
@@ -311,4 +221,3 @@ def train_model(args: argparse.Namespace, store: Any, out: Path) -> int:
             f"{m['val_reward_mse_const_openloop']:.4f}); checkpoint {ckpt}"
         )
     return 0
-

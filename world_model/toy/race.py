@@ -143,17 +143,12 @@ def race(
             })
             if progress is not None:
                 progress.update(1)
-    summary = []
-    for name in names:
-        mine = [r for r in runs if r["optimizer"] == name]
-        hits = [r["first_hit"] for r in mine if r["first_hit"] is not None]
-        summary.append({
-            "optimizer": name,
-            "success_rate": sum(r["success"] for r in mine) / len(mine),
-            "reached": len(hits),
-            "median_evaluations_to_basin": statistics.median(hits) if hits else None,
-            "mean_final_return": statistics.fmean(r["final_return"] for r in mine),
-        })
+    summary = summarize(runs, names, lambda mine, hits: {
+        "success_rate": sum(r["success"] for r in mine) / len(mine),
+        "reached": len(hits),
+        "median_evaluations_to_basin": statistics.median(hits) if hits else None,
+        "mean_final_return": statistics.fmean(r["final_return"] for r in mine),
+    })
     return {
         "terrain": terrain.name,
         "optimum": list(terrain.optimum),
@@ -187,15 +182,25 @@ def lqr_race(names: list[str], seeds: int, budget: int, horizon: int, tolerance:
                          "evaluations": out["evaluations"], "first_hit": out["first_hit"]})
             if progress is not None:
                 progress.update(1)
+    summary = summarize(runs, names, lambda mine, hits: {
+        "reached": len(hits),
+        "median_evaluations_to_tolerance": statistics.median(hits) if hits else None,
+        "median_final_gap": statistics.median(r["gap"] for r in mine),
+    })
+    return {"horizon": horizon, "tolerance": tolerance, "budget": budget,
+            "options": {n: OPTIONS_LQR.get(n, {}) for n in names}, "summary": summary, "runs": runs}
+
+
+def summarize(runs: list[dict[str, Any]], names: list[str],
+              row: Callable[[list[dict[str, Any]], list[int]], dict[str, Any]]) -> list[dict[str, Any]]:
+    """One summary row per optimizer in ``names``: ``{"optimizer": name, **row(its runs, their first hits)}``
+    (the evaluations at which each run that reached the target first did; runs that never did are left out)."""
     summary = []
     for name in names:
         mine = [r for r in runs if r["optimizer"] == name]
         hits = [r["first_hit"] for r in mine if r["first_hit"] is not None]
-        summary.append({"optimizer": name, "reached": len(hits),
-                        "median_evaluations_to_tolerance": statistics.median(hits) if hits else None,
-                        "median_final_gap": statistics.median(r["gap"] for r in mine)})
-    return {"horizon": horizon, "tolerance": tolerance, "budget": budget,
-            "options": {n: OPTIONS_LQR.get(n, {}) for n in names}, "summary": summary, "runs": runs}
+        summary.append({"optimizer": name, **row(mine, hits)})
+    return summary
 
 
 def _number(x: float | None, digits: int = 0) -> str:

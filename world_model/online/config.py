@@ -1,0 +1,60 @@
+"""What the online loop is told: its schedule (``LoopConfig``) and how it plans (``PlanConfig``)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """The loop's schedule: S random seed episodes, then {C model updates; one planned episode} until N env steps."""
+
+    env_steps: int
+    """Total env steps to reach (N; env steps are decisions × action repeat)."""
+    seed_episodes: int = 5
+    """Random episodes before the first model (S)."""
+    updates_per_episode: int = 100
+    """Model updates before each planned episode (C)."""
+    eval_every: int = 5000
+    """Env steps between evaluation episodes (E; planned without noise, seeded apart), and one at the end."""
+    noise: float = 0.3
+    """Std of the Gaussian noise added to each planned action of a training episode."""
+    seed: int = 0
+    """Seeds the episodes, the planners, the model's initialization and the batches."""
+
+    def __post_init__(self) -> None:
+        for name in ("env_steps", "seed_episodes", "updates_per_episode", "eval_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"LoopConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not (math.isfinite(self.noise) and self.noise >= 0):
+            raise ValueError(f"LoopConfig.noise must be a finite number >= 0, got {self.noise}")
+        if self.seed < 0:
+            raise ValueError(f"LoopConfig.seed must be >= 0, got {self.seed}")
+
+
+@dataclass(frozen=True)
+class PlanConfig:
+    """How each decision is planned: any registered optimizer over ``[N, H, A]`` action sequences."""
+
+    optimizer: str = "cem"
+    """A name of ``planner.OPTIMIZERS``."""
+    horizon: int = 12
+    """Decisions looked ahead (H)."""
+    options: dict[str, Any] = field(default_factory=dict)
+    """The optimizer's budget in the shared vocabulary (population, elites, iterations; what it takes)."""
+    warm_start: bool = True
+    """Start each decision's search from the previous plan shifted by one step."""
+
+    @classmethod
+    def from_preset(cls, preset: Any, optimizer: str = "cem", horizon: int | None = None,
+                    **budget: int) -> PlanConfig:  # fmt: skip
+        """The preset's budget (a ``planner.presets.PlannerPreset``) for ``optimizer``, with ``budget`` overrides.
+
+        Raises:
+            ValueError: an unknown optimizer, or a budget option it does not take.
+        """
+        from planner.presets import options_for
+
+        return cls(optimizer, horizon or preset.horizon, options_for(optimizer, preset, budget), preset.warm_start)
