@@ -3,8 +3,9 @@
     python benchmarks/model_diagnosis.py --model benchmarks/six-tasks/models/finger-spin --episodes 2 \\
         --json benchmarks/six-tasks/diagnosis/finger-spin.json
 
-Each episode is planned as the loop's evaluation plans it (CEM at the preset's budget, or at ``--horizon H``, the
-value head when the model has one). Then, on the episode's own decisions (``world_model.learned.diagnosis``):
+Each episode is planned as the loop's evaluation plans it: CEM at the model's own loop's preset, horizon and
+budget (``--preset`` / ``--horizon`` override them), with the value head when the model has one. Then, on the
+episode's own decisions (``world_model.learned.diagnosis``):
 
 * the open-loop reward sums over the planner's horizon from every belief, along the actions really executed
   (the prior's mean path and the mean of ``--particles`` sampled paths, as the planner samples), against the
@@ -19,7 +20,6 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -30,15 +30,16 @@ from data import atomic
 from world_model import cli as _cli
 
 
-def run(model_dir: Path, episodes: int, preset: str, particles: int, tail: int | None, seed: int,
+def run(model_dir: Path, episodes: int, preset: str | None, particles: int, tail: int | None, seed: int,
         horizon: int | None = None) -> dict[str, Any]:  # fmt: skip
     from planner import make_optimizer
     from planner.mpc import MPC
-    from planner.presets import options_for
     from world_model.agents.agent import LatentAgent
+    from world_model.api import run_plan
     from world_model.learned import diagnosis
     from world_model.learned.checkpoint import load_model, read_checkpoint
     from world_model.learned.training import TrainConfig
+    from world_model.online import PlanConfig
     from world_model.presets import PRESETS
 
     model, spec = load_model(model_dir, expect_task=None)
@@ -49,13 +50,17 @@ def run(model_dir: Path, episodes: int, preset: str, particles: int, tail: int |
     elif tail >= env.max_decisions:
         raise _cli.UsageError(f"--tail {tail}: {spec.task}'s episodes have {env.max_decisions} decisions; "
                               f"give fewer")  # fmt: skip
-    p = PRESETS[preset].planner
-    if horizon is not None:  # e.g. the loop's own --horizon, which the preset does not know
-        p = replace(p, horizon=horizon)
+    payload = read_checkpoint(model_dir)
+    extra = dict(payload.get("extra") or {})
+    preset = preset or (extra.get("preset") if extra.get("preset") in PRESETS else "cpu")
+    if preset == extra.get("preset", "cpu"):  # the loop's own horizon and budget, as run_mpc plans it by default
+        p = run_plan({**extra, "preset": preset}, "cem", horizon)
+    else:
+        p = PlanConfig.from_preset(PRESETS[preset].planner, "cem", horizon)
     opt = make_optimizer("cem", shape=(p.horizon, *env.action_shape), low=env.action_low, high=env.action_high,
-                         seed=seed, **options_for("cem", p))  # fmt: skip
+                         seed=seed, **p.options)  # fmt: skip
     agent = LatentAgent(model, MPC(opt, warm_start=p.warm_start, seed=seed), seed=seed)
-    train = read_checkpoint(model_dir).get("train_config") or {}
+    train = payload.get("train_config") or {}
     discount = float(train.get("value_discount", TrainConfig.value_discount))
     rows = []
     for e in range(episodes):
@@ -108,12 +113,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--model", type=Path, required=True, help="a train-model / train-agent OUT folder")
     p.add_argument("--json", type=Path, required=True, help="where the results go (written atomically)")
     p.add_argument("--episodes", type=_cli.positive_int, default=2, help="real episodes to plan (default 2)")
-    p.add_argument("--preset", choices=("cpu", "planet", "tiny"), default="cpu", help="planning budget (cpu)")
+    p.add_argument("--preset", choices=("cpu", "planet", "tiny"), default=None,
+                   help="planning budget (default: the model's own loop's preset, horizon and budget)")
     p.add_argument("--particles", type=_cli.positive_int, default=8, help="sampled paths per window (default 8)")
     p.add_argument("--tail", type=_cli.nonnegative_int, default=None,
                    help="decisions left out at the episode's end for the value's check (default: half)")
     p.add_argument("--horizon", type=_cli.positive_int, default=None,
-                   help="plan and predict open loop over H decisions (default: the preset's)")
+                   help="plan and predict open loop over H decisions (default: the model's loop's, else the preset's)")
     p.add_argument("--seed", type=_cli.nonnegative_int, default=0)
     p.add_argument("--threads", type=_cli.positive_int, default=1)
     args = p.parse_args(argv)

@@ -66,10 +66,11 @@ def test_the_benchmark_plans_real_episodes_and_writes_its_json(tiny_dataset: Pat
     assert r.returncode == 0, r.stderr[-2000:]
     out = tmp_path / "diag.json"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "model_diagnosis.py"), "--model", str(trained), "--episodes", "1",
-           "--preset", "tiny", "--particles", "2", "--json", str(out)]  # fmt: skip
+           "--particles", "2", "--json", str(out)]  # fmt: skip
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=HANG_S)
     assert done.returncode == 0, done.stderr[-2000:]
     d = json.loads(out.read_text())
+    assert (d["preset"], d["horizon"]) == ("tiny", 6), "no planner flags: the model's own preset and horizon"
     assert d["task"] == "cartpole-swingup" and len(d["episodes"]) == 1 and d["value_head"] is True
     assert d["episodes"][0]["decisions"] == 125 and d["tail"] == 62
     assert {"open_loop_sampled.bias", "value.corr", "return"} <= set(d["mean"])

@@ -218,6 +218,9 @@ def test_a_trained_model_plans_with_its_loops_budget_unless_told_otherwise(tmp_p
         s = settings(model, f"{name}-own", "--preset", "tiny")
         assert (s["budget"], s["horizon"], s["population"], s["elites"], s["iterations"]) == (
             "the model's loop", 3, 12, 3, 2), s
+    for model, name in ((run, "run"), (shipped, "shipped")):  # no planner flag at all: the loop's preset too
+        s = settings(model, f"{name}-default")
+        assert (s["preset"], s["budget"], s["horizon"], s["population"]) == ("tiny", "the model's loop", 3, 12), s
     s = settings(shipped, "flag", "--preset", "tiny", "--horizon", 5, "--population", 8)
     assert (s["horizon"], s["population"], s["elites"]) == (5, 8, 3), s
     s = settings(shipped, "other-preset", "--preset", "cpu")

@@ -1,7 +1,7 @@
 """A population ``[N, dim θ]`` evaluated over Ray actors: the planner's ``Evaluator`` protocol, sharded.
 
-Each shard is an actor that builds its own evaluator from the policy search's flags (a model folder or
-``sim``, seeds; ``world_model.jobs.policy_search.build_search``), never from a pickled model or simulator.
+Each shard is an actor that builds its own evaluator from the policy search's ``SearchSpec`` (a model folder
+or ``sim``, seeds; ``world_model.agents.search_setup.build_search``), never from a pickled model or simulator.
 The rows are split into contiguous blocks, one per shard, and the returns put back in row order. The
 evaluators use common random numbers (every call rolls out from the same start states with the same noise,
 whatever the row), so a row's return depends on neither the generation's split nor the number of shards:
@@ -18,21 +18,18 @@ import torch
 from torch import Tensor
 
 from planner.protocols import Rollout, batch_dims
+from world_model.agents.search_setup import SearchSpec, build_search  # imports world_model.cli: sets MUJOCO_GL
 
 #: A shard that dies is restarted (it rebuilds its evaluator) and its batch retried, this often.
 MAX_RESTARTS = 3
 
 
 class PolicyShard:
-    """One actor: the evaluator a policy search with these flags would build."""
+    """One actor: the evaluator a policy search with this spec would build."""
 
-    def __init__(self, argv: list[str]) -> None:
-        import world_model.cli  # noqa: F401  (first: sets MUJOCO_GL before mujoco is imported)
-        from world_model.jobs import policy_search
-
-        args = policy_search.parse_args(argv)
-        torch.set_num_threads(args.threads)
-        self.evaluator = policy_search.build_search(args).evaluator
+    def __init__(self, spec: SearchSpec) -> None:
+        torch.set_num_threads(spec.threads)
+        self.evaluator = build_search(spec).evaluator
 
     def evaluate(self, candidates: Tensor) -> Tensor:
         with torch.no_grad():
@@ -45,20 +42,20 @@ class PolicyShard:
 
 
 class ShardedEvaluator:
-    """``evaluate`` / ``rollout`` of ``[N, *shape]`` split over ``shards`` actors built from ``argv``.
+    """``evaluate`` / ``rollout`` of ``[N, *shape]`` split over ``shards`` actors built from ``spec``.
 
-    ``local`` is the driver's own evaluator for the same flags: it gives the shape, and the shards must agree
+    ``local`` is the driver's own evaluator for the same spec: it gives the shape, and the shards must agree
     with it. ``on_close`` runs after the actors are gone (e.g. stopping the Ray instance the caller started).
     """
 
-    def __init__(self, ray: Any, argv: list[str], shards: int, local: Any,
+    def __init__(self, ray: Any, spec: SearchSpec, shards: int, local: Any,
                  on_close: Callable[[], None] | None = None) -> None:  # fmt: skip
         if shards < 1:
             raise ValueError(f"shards must be >= 1, got {shards}")
         self.ray, self.local, self.on_close = ray, local, on_close
         self.shape = tuple(local.shape)
         actor = ray.remote(num_cpus=1, max_restarts=MAX_RESTARTS, max_task_retries=MAX_RESTARTS)(PolicyShard)
-        self.actors = [actor.remote(argv) for _ in range(shards)]
+        self.actors = [actor.remote(spec) for _ in range(shards)]
 
     def _split(self, candidates: Tensor) -> list[Tensor]:
         lead = batch_dims(candidates, self.shape, "ShardedEvaluator")

@@ -18,17 +18,15 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from world_model import cli as _cli  # first: sets MUJOCO_GL before mujoco is imported
 from world_model import recording as _recording
+from world_model.agents.search_setup import SearchSpec, build_search
 from world_model.cli import (
     ArgumentParser,
-    RunError,
     UsageError,
     nonnegative_int,
     positive_float,
@@ -111,84 +109,12 @@ def build_optimizer(args: argparse.Namespace, dim: int, options: dict[str, Any])
         raise UsageError(str(e)) from None
 
 
-def observation_stats(env: Any, seed: int, episodes: int = 2) -> tuple[Any, Any]:
-    """Mean and std ``[D]`` of the observations of uniform-random episodes (std floored at 0.01)."""
-    import numpy as np
-
-    rng = np.random.default_rng(seed)
-    seen = []
-    for e in range(episodes):
-        obs, done = env.reset(seed=seed + e), False
-        seen.append(obs)
-        while not done:
-            obs, _, done = env.step(rng.uniform(env.action_low, env.action_high))
-            seen.append(obs)
-    seen = np.asarray(seen, dtype=np.float64)
-    return seen.mean(0), np.maximum(seen.std(0), 1e-2)
-
-
-
-@dataclass
-class Search:
-    """What a policy search runs on, built from its flags alone (so a shard on another node builds the same)."""
-
-    env: Any
-    policy: Any
-    evaluator: Any
-    starts_info: list[Any]
-    data: Path | None
-    repeat: int
-    horizon: int
-
-
-def build_search(args: argparse.Namespace) -> Search:
-    """The environment, the policy and Û(θ)'s evaluator for these flags (the model loaded from its folder)."""
-    from planner.policies import make_policy
-
-    model, spec, trained = _cli.load_planning_model(args.model)
-    if spec is not None and spec.obs_kind != "proprio":
-        raise UsageError(f"--model {args.model} observes pixels; policy search needs a proprio model")
-    env = _cli.planning_env(args.task, spec, args.model, seed=args.seed, episode_steps=args.episode_steps,
-                            action_repeat=args.action_repeat)  # fmt: skip
-    data = store = None
-    if spec is not None:
-        named = trained.get("data")
-        if args.data is not None and not args.data.is_dir():
-            what = "is a file, expected a dataset folder" if args.data.exists() else "no such dataset folder"
-            raise UsageError(f"--data {args.data}: {what}")
-        data = args.data or next((Path(d) for d in (named, Path(args.model) / "data") if d and Path(d).is_dir()),
-                                 None)  # fmt: skip
-        if data is None:
-            raise UsageError(f"--data: no dataset for --model {args.model} (it names {named!r}); pass --data DIR")
-        store = _open_data(Path(data), spec, args.model)
-    repeat = env.action_repeat
-    horizon = args.horizon or env.max_decisions
-    base = args.seed * 10_007
-
-    if model is None:
-        mean, std = observation_stats(env, base + 200_000)
-    else:
-        mean, std = model.obs_mean.cpu().double(), model.obs_std.cpu().double()
-    policy = make_policy(args.policy, env.obs_shape[0], env.action_low, env.action_high, mean, std,
-                         hidden=args.hidden or 16)  # fmt: skip
-
-    starts_info: list[Any]
-    if model is None:
-        from world_model.agents.policy_eval import SimulatorPolicyEvaluator
-
-        starts = []
-        for i in range(args.rollouts):
-            env.reset(seed=base + 100_000 + i)
-            starts.append(env.physics.copy(share_model=False))
-        evaluator: Any = SimulatorPolicyEvaluator.from_env(env.dm_env, starts, policy, horizon, repeat,
-                                                           discount=args.discount, nthread=args.threads)  # fmt: skip
-        starts_info = [base + 100_000 + i for i in range(args.rollouts)]
-    else:
-        from world_model.agents.policy_eval import LatentPolicyEvaluator
-
-        beliefs, starts_info = _latent_starts(model, store, args.rollouts, base + 300_000)
-        evaluator = LatentPolicyEvaluator(model, policy, beliefs, horizon, discount=args.discount, seed=args.seed)
-    return Search(env, policy, evaluator, starts_info, Path(data) if data is not None else None, repeat, horizon)
+def search_spec(args: argparse.Namespace) -> SearchSpec:
+    """The ``SearchSpec`` these flags give: what ``build_search`` (here and on each Ray shard) builds from."""
+    return SearchSpec(model=args.model, task=args.task, seed=args.seed, episode_steps=args.episode_steps,
+                      action_repeat=args.action_repeat, data=args.data, horizon=args.horizon, policy=args.policy,
+                      hidden=args.hidden, rollouts=args.rollouts, discount=args.discount,
+                      threads=args.threads)  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -205,7 +131,8 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
     options = optimizer_options(args)
-    search = build_search(args)
+    spec = search_spec(args)
+    search = build_search(spec)
     env, policy, repeat, horizon = search.env, search.policy, search.repeat, search.horizon
     opt = build_optimizer(args, policy.dim, options)
     options = dict(opt.options)
@@ -215,9 +142,8 @@ def main(argv: list[str] | None = None) -> int:
         from world_model.dist.sharded import ShardedEvaluator
 
         ray = cluster.start(args.workers if not args.address else None, args.address)
-        # Each shard builds the same evaluator from these flags (paths and seeds, never a pickled model).
-        evaluator = ShardedEvaluator(ray, list(argv if argv is not None else sys.argv[1:]), args.workers,
-                                     local=search.evaluator, on_close=cluster.stop)  # fmt: skip
+        # Each shard builds the same evaluator from the spec (paths and seeds, never a pickled model).
+        evaluator = ShardedEvaluator(ray, spec, args.workers, local=search.evaluator, on_close=cluster.stop)
     try:
         out = _cli.prepare_out(out, markers=(RESULTS,))  # only now: every input above is checked
         _cli.unmark_complete(out)
@@ -300,51 +226,6 @@ def main(argv: list[str] | None = None) -> int:
     )
     _cli.mark_complete(out, "policy-search", results["mean"], episodes=len(results["returns"]))
     return 0
-
-
-def _open_data(data: Path, spec: Any, model_path: str) -> Any:
-    """The dataset at ``data``, checked to hold what the model at ``model_path`` (its ``spec``) observes."""
-    from data.store import DatasetError, EpisodeStore
-
-    try:
-        store = EpisodeStore.open(data)
-    except DatasetError as e:
-        raise _cli.dataset_error(e, data) from None
-    m = store.meta
-    if (m.task, m.obs_kind, tuple(m.obs_shape)) != (spec.task, spec.obs_kind, tuple(spec.obs_shape)):
-        raise UsageError(f"--data {data} holds {m.task} {m.obs_kind} observations {list(m.obs_shape)}; --model "
-                         f"{model_path} was trained on {spec.task} {spec.obs_kind} observations "
-                         f"{list(spec.obs_shape)}")  # fmt: skip
-    if store.num_episodes == 0:
-        raise UsageError(f"--data {data} holds no episodes")
-    return store
-
-
-def _latent_starts(model: Any, store: Any, m: int, seed: int) -> tuple[Any, list[list[int]]]:
-    """m beliefs filtered from random (episode, time) pairs of the dataset ``store``, and the pairs."""
-    import numpy as np
-    import torch
-
-    from data.store import DatasetError
-    from world_model.agents.policy_eval import filter_starts
-    from world_model.learned.rssm import LatentState
-
-    rng = np.random.default_rng(seed)
-    indices = store.indices()
-    deters, stochs, pairs = [], [], []
-    for _ in range(m):
-        index = int(indices[rng.integers(len(indices))])
-        try:
-            episode = store.load(index)
-        except DatasetError as e:
-            raise RunError(f"--data: {e}") from None
-        obs, actions = episode[store.meta.obs_key], episode["action"]
-        t = int(rng.integers(len(actions)))
-        belief = filter_starts(model, torch.as_tensor(obs)[None], torch.as_tensor(actions)[None], [t])
-        deters.append(belief.deter)
-        stochs.append(belief.stoch)
-        pairs.append([index, t])
-    return LatentState(torch.cat(deters), torch.cat(stochs)), pairs
 
 
 def _open_recording(args: argparse.Namespace, out: Path) -> Any:

@@ -35,7 +35,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--model", required=True, help="'sim' (MuJoCo itself) or a train-model OUT folder")
     p.add_argument("--optimizer", default=None, help="a registered optimizer (default cem)")
     p.add_argument("--episodes", type=positive_int, default=5, help="episodes to run (default 5)")
-    p.add_argument("--preset", choices=PRESET_NAMES, default=None, help="planning budget (default planet)")
+    p.add_argument("--preset", choices=PRESET_NAMES, default=None,
+                   help="planning budget (default: a trained model's own loop's preset, horizon and budget; "
+                        "planet for --model sim)")
     p.add_argument("--horizon", type=positive_int, default=None, help="decisions planned ahead (H)")
     p.add_argument("--population", type=positive_int, default=None, help="candidates per iteration (N)")
     p.add_argument("--elites", type=positive_int, default=None, help="candidates refit to (K)")
@@ -72,7 +74,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
             raise UsageError(f"--policy runs the policy without planning, so {planner_flags[0]} does not apply; "
                              f"drop {', '.join(planner_flags)}")  # fmt: skip
     args.optimizer, args.opt = args.optimizer or "cem", args.opt or []
-    args.preset = args.preset or "planet"
     args.noise = 0.0 if args.noise is None else args.noise
     particles_given, args.particles = args.particles is not None, args.particles or 1
     if not (math.isfinite(args.noise) and args.noise >= 0):
@@ -86,6 +87,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if args.policy is not None and args.policy_prior is not None:
         raise UsageError("give --policy or --policy-prior, not both")
     return args
+
+
+def model_preset(trained: dict[str, Any]) -> str:
+    """The preset a plan without ``--preset`` takes: the trained model's own (its checkpoint's ``extra``; with the
+    optimizer the loop used, then its horizon and budget too), else PlaNet's (``--model sim``, or a model that
+    names none)."""
+    return trained.get("preset") if trained.get("preset") in PRESET_NAMES else "planet"
 
 
 def build_planner(args: argparse.Namespace, action_shape: tuple[int, ...], low: Any, high: Any,
@@ -148,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     model, spec, trained = _cli.load_planning_model(args.model, args.device)
     env = _cli.planning_env(args.task, spec, args.model, seed=args.seed, episode_steps=args.episode_steps,
                             action_repeat=args.action_repeat)  # fmt: skip
+    args.preset = args.preset or model_preset(trained)
     mpc, settings = build_planner(args, tuple(env.action_shape), env.action_low, env.action_high, trained)
     settings.update(model_heads(args, model))
     agent, mpc, settings = build_agent(args, env, model, mpc, settings)

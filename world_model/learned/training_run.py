@@ -1,6 +1,6 @@
 """The state a training job starts from: a new model, or a run resumed from its checkpoint.
 
-train-model and the online loop (``world_model.jobs``) both begin by either building a fresh RSSM
+train-model (``learned.fit``) and the online loop (``world_model.online``) both begin by either building a fresh RSSM
 (global RNGs seeded, proprio normalization from the given observations, Adam, the batch generator
 seeded) or restoring one from ``latest.pt`` (weights, Adam's state, the generator's state, the step);
 ``new_run`` and ``resume_run`` are that one routine, so a resumed run continues bit for bit.
