@@ -400,6 +400,26 @@ def test_c_kernels_portable_build_without_avx512(monkeypatch: pytest.MonkeyPatch
 
 
 @needs_kernels
+def test_the_fma_peak_kernel_does_the_flops_it_counts() -> None:
+    """kernels.c's fma_peak: every chain converges to b / (1 - a) = 2 exactly, so the lanes' sum is 2 per lane of
+    every chain, which is flops_per_iter / 2 FMAs x 2; the timed slice counts iters x that, on each thread."""
+    import ctypes
+
+    lib = ckernels.load()
+    per_iter = int(lib.fma_peak_flops_per_iter())
+    lanes = per_iter // 2  # one FMA per lane of each chain per iteration
+    assert lanes % 16 == 0 and lanes // 16 in (3, 6, 16), lanes
+    out = ctypes.c_float()
+    ticks = lib.fma_peak(200, ctypes.byref(out))
+    assert out.value == 2.0 * lanes
+    assert (ticks > 0) == (platform.machine() == "x86_64")
+    for threads in (1, 2):
+        run = pb.fma_slice(seconds=0.01, threads=threads)
+        assert run.flops == run.flops_per_thread_call * threads and run.flops % per_iter == 0
+        assert run().wall > 0
+
+
+@needs_kernels
 def test_the_loaded_build_follows_this_cpus_flags() -> None:
     """-march=native: AVX-512 where the CPU has it, else AVX2's path, with the tiles each path was tuned for."""
     info = ckernels.build_info()

@@ -167,6 +167,68 @@ def peak_slice(seconds: float = 0.3, n: int = 1024, device: str = "cpu") -> Call
     return run
 
 
+def fma_slice(seconds: float = 0.3, threads: int = 1) -> Callable[[], Timing] | None:
+    """The FMA peak over a slice of about ``seconds``: ``kernels.c``'s ``fma_peak`` (independent FMAs at the
+    kernels' vector width, nothing else) on ``threads`` threads at once; ``run.flops / t`` is the peak over
+    that slice, and ``run.ticks`` the time-stamp counter's ticks of its last call (thread 0). None without the
+    C kernels. A true limit of the machine: torch's sgemm, the other reference, is below it on some CPUs."""
+    import ctypes
+    from concurrent.futures import ThreadPoolExecutor
+
+    from world_model.learned import ckernels
+
+    lib = ckernels.load()
+    if lib is None:
+        return None
+    per_iter = int(lib.fma_peak_flops_per_iter())
+    sink = (ctypes.c_float * threads)()
+
+    def call(iters: int, k: int = 0) -> int:  # ctypes lets go of the GIL: the threads run side by side
+        return int(lib.fma_peak(iters, ctypes.byref(sink, 4 * k)))
+
+    iters = 1 << 16
+    while True:
+        t = timed(lambda n=iters: call(n))
+        if t.wall > seconds / 8 or iters > 1 << 34:
+            break
+        iters *= 4
+    iters = max(1, round(iters * seconds / max(t.wall, 1e-9)))
+    pool = ThreadPoolExecutor(threads) if threads > 1 else None
+
+    def run() -> Timing:
+        if pool is None:
+            got: list[int] = []
+            t = timed(lambda: got.append(call(iters)))
+        else:
+            got = []
+            t = timed(lambda: got.extend(pool.map(call, [iters] * threads, range(threads))))
+        run.ticks = got[0]  # type: ignore[attr-defined]
+        return t
+
+    run.flops = per_iter * iters * threads  # type: ignore[attr-defined]
+    run.flops_per_thread_call = per_iter * iters  # type: ignore[attr-defined]
+    run()
+    return run
+
+
+def fma_peak(repeats: int = 5, threads: int = 1) -> dict[str, float] | None:
+    """The FMA peak (``fma_slice``): best GFLOP/s by each clock over ``repeats`` slices, and FLOPs per
+    time-stamp-counter tick per thread (reference cycles); None without the C kernels."""
+    run = fma_slice(threads=threads)
+    if run is None:
+        return None
+    best = {c: 0.0 for c in CLOCKS}
+    per_tick = 0.0
+    for _ in range(repeats):
+        t = run()
+        for c in CLOCKS:
+            best[c] = max(best[c], run.flops / t.get(c) / 1e9)  # type: ignore[attr-defined]
+        if run.ticks:  # type: ignore[attr-defined]
+            per_tick = max(per_tick, run.flops_per_thread_call / run.ticks)  # type: ignore[attr-defined]
+    return {"wall_gflops": best["wall"], "cpu_gflops": best["cpu"], "flops_per_tsc_tick_per_thread": per_tick,
+            "threads": threads}  # fmt: skip
+
+
 def paired(first: Callable[[], object], second: Callable[[], object], pairs: int,
            device: str = "cpu") -> list[tuple[Timing, Timing]]:  # fmt: skip
     """``pairs`` adjacent timings of ``first`` and ``second`` (ABBA order, so neither always runs first):

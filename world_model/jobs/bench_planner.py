@@ -1,8 +1,11 @@
 """Benchmark the latent planner at PlaNet settings against this machine's matmul peak, TorchRL and a plain loop.
 
 One process, one model (PlaNet-size RSSM, random weights), one belief; PlaNet's CEM (N=1000, H=12, I=10,
-K=100). Contenders are timed round-robin so drift in the machine's load hits all alike; ratios come from
-the same run. Prints a table and writes JSON (``--json``) and the scaling plot (``--plot``).
+K=100). Two references for the machine's peak, each paired with the planner's timings: torch's one-thread sgemm
+(``fraction_of_peak``) and the FMA units' throughput at the kernels' vector width (``fraction_of_fma_peak``, from
+``kernels.c``'s ``fma_peak``), the true limit: on AMD CPUs sgemm stays well below it. Contenders are timed
+round-robin so drift in the machine's load hits all alike; ratios come from the same run. Prints a table and
+writes JSON (``--json``) and the scaling plot (``--plot``).
 
     python scripts/bench_planner.py --threads 1 --json benchmarks/planner-cpu.json --plot docs/scaling.png
 """
@@ -91,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     bar = tqdm(total=steps, desc="bench", unit="run", file=sys.stderr, disable=None)
 
     peak = pb.matmul_peak(repeats=3 if args.quick else 5, device=args.device)
+    fma = pb.fma_peak(repeats=3 if args.quick else 5, threads=args.threads) if args.device == "cpu" else None
     bar.update()
     main_runs = pb.interleaved(main_set, repeats, args.device, on_step=bar.update)
     small_runs = pb.interleaved(small_set, small_repeats, args.device, on_step=bar.update)
@@ -109,6 +113,10 @@ def main(argv: list[str] | None = None) -> int:
     decision_flops = flops * base.transitions
     peak_pairs = pb.paired(main_set["ours"], slice_, pairs, args.device)
     paired_peak = [decision_flops / a.get(clock) / (slice_.flops / b.get(clock)) for a, b in peak_pairs]
+    # The same against the FMA units' own limit (issue 37): on AMD CPUs torch's sgemm is below it.
+    fma_run = pb.fma_slice(threads=args.threads) if fma is not None else None
+    fma_pairs = pb.paired(main_set["ours"], fma_run, pairs, args.device) if fma_run else []
+    paired_fma = [decision_flops / a.get(clock) / (fma_run.flops / b.get(clock)) for a, b in fma_pairs]
     paired_rivals: dict[str, list[float]] = {}
     for label, table, rival in (("torchrl", main_set, "torchrl"), ("torchrl_n100", small_set, "torchrl"),
                                 ("plain_loop", main_set, "plain"), ("plain_loop_n100", small_set, "plain")):
@@ -162,6 +170,11 @@ def main(argv: list[str] | None = None) -> int:
         "matmul_peak_gflops": peak_gflops,
         "fraction_of_peak": pb.spread(paired_peak)["median"],
         "fraction_of_peak_spread": pb.spread(paired_peak),
+        "fma_peak_gflops": fma[f"{clock}_gflops"] if fma else None,
+        "fraction_of_fma_peak": pb.spread(paired_fma)["median"] if paired_fma else None,
+        "fraction_of_fma_peak_spread": pb.spread(paired_fma) if paired_fma else None,
+        "sgemm_over_fma_peak": (pb.spread(paired_fma)["median"] / pb.spread(paired_peak)["median"]
+                                if paired_fma else None),  # fmt: skip
         "speedup_vs_torchrl": median("torchrl"),
         "speedup_vs_torchrl_n100": median("torchrl_n100"),
         "speedup_vs_plain_loop": median("plain_loop"),
@@ -183,6 +196,9 @@ def main(argv: list[str] | None = None) -> int:
         "contenders_n100": small_s,
         "memory_n1000": memory,
         "matmul_peak": {"start": peak, "end": peak_again},
+        "fma_peak": {"start": fma, "method": "kernels.c fma_peak: independent FMAs at the kernels' vector width "
+                     "(16 lanes: one zmm, or 2 ymm / 4 xmm), on --threads threads; flops per TSC tick is per "
+                     "reference cycle, not per core clock"},
         "settings": {
             "problem": vars(base), "flops_per_transition": flops, "device": args.device, "threads": args.threads,
             "clock": clock, "repeats": repeats, "quick": args.quick, "chunk": DEFAULT_CHUNK,
@@ -215,6 +231,8 @@ def _table(r: dict, main_s: dict, small_s: dict) -> str:
         f"{r['fraction_of_peak_spread']['q1']:.3f}-{r['fraction_of_peak_spread']['q3']:.3f}, "
         f"{r['fraction_of_peak_spread']['pairs']} pairs; best-of {r['fraction_of_peak_best_of']:.3f} of "
         f"{r['matmul_peak_gflops']:.1f})",
+        f"  paired fraction of the FMA peak {_fmt(r['fraction_of_fma_peak'])} ({_fmt(r['fma_peak_gflops'])} GFLOP/s; "
+        f"sgemm reaches {_fmt(r['sgemm_over_fma_peak'])} of it)",
         f"  speedup vs torchrl {_fmt(r['speedup_vs_torchrl'])} (N=100: {_fmt(r['speedup_vs_torchrl_n100'])})   "
         f"vs plain loop {_fmt(r['speedup_vs_plain_loop'])} (N=100: {_fmt(r['speedup_vs_plain_loop_n100'])})",
         f"  per transition: N=1000 {r['us_per_transition_n1000']:.2f} us, N=100 {r['us_per_transition_n100']:.2f} us "

@@ -56,6 +56,8 @@ SIGNATURES = {
     "rssm_workspace": ((_W, _I, _I), _I),
     "rssm_imagine": ((_W, _I, _I, _I, _P, _I, _P, _I, _P, _P, _I, _I, _P, _I, _P, _I, _I, _P), None),
     "rssm_build": ((), ctypes.c_char_p),
+    "fma_peak": ((_I, _P), ctypes.c_uint64),
+    "fma_peak_flops_per_iter": ((), _I),
 }
 
 

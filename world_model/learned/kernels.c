@@ -784,3 +784,50 @@ void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, con
         }
     }
 }
+
+/* The machine's peak at the kernels' own vector width (bench_planner's fraction_of_fma_peak): ``iters`` rounds
+ * of FMA_CHAINS independent chains, each a dependent acc = b + acc * a on 16 lanes (one zmm, or VPARTS native
+ * vectors), so that chains x parts cover FMA latency x pipes on the CPUs measured and nothing but the FMA
+ * units limits it (a, b and the accumulators stay in registers; acc converges to 2, no denormals). ``out``
+ * gets the lanes' sum, so the loop cannot be dropped. Returns the time-stamp counter's ticks over the loop
+ * (reference cycles, not the core's clock; 0 where there is no TSC). */
+#if defined(__AVX512F__)
+#define FMA_CHAINS 16 /* 16 of the 32 zmm */
+#elif defined(__AVX__)
+#define FMA_CHAINS 6 /* 12 of the 16 ymm, a and b in 4 more */
+#else
+#define FMA_CHAINS 3 /* 12 of the 16 xmm / 32 NEON registers */
+#endif
+#if defined(__x86_64__) && !defined(LATENT_MPC_PROFILE)
+#include <x86intrin.h>
+#endif
+
+int64_t fma_peak_flops_per_iter(void) { return (int64_t)FMA_CHAINS * VL * 2; }
+
+uint64_t fma_peak(int64_t iters, float *out) {
+    float init[VL * (FMA_CHAINS + 2)];
+    for (int i = 0; i < VL * FMA_CHAINS; i++) init[i] = (float)(i % 7) * 0.125f;
+    for (int i = 0; i < VL; i++) init[VL * FMA_CHAINS + i] = 0.5f, init[VL * (FMA_CHAINS + 1) + i] = 1.0f;
+    v16 acc[FMA_CHAINS];
+    for (int c = 0; c < FMA_CHAINS; c++) acc[c] = load16(init + VL * c);
+    const v16 a = load16(init + VL * FMA_CHAINS), b = load16(init + VL * (FMA_CHAINS + 1));
+#if defined(__x86_64__)
+    uint64_t t0 = __rdtsc();
+#endif
+    for (int64_t it = 0; it < iters; it++) {
+#pragma GCC unroll 16
+        for (int c = 0; c < FMA_CHAINS; c++) acc[c] = vfmav(b, acc[c], a);
+    }
+#if defined(__x86_64__)
+    uint64_t ticks = __rdtsc() - t0;
+#else
+    uint64_t ticks = 0;
+#endif
+    float lanes[VL], sum = 0.0f;
+    for (int c = 0; c < FMA_CHAINS; c++) {
+        store16(lanes, acc[c]);
+        for (int i = 0; i < VL; i++) sum += lanes[i];
+    }
+    *out = sum;
+    return ticks;
+}
