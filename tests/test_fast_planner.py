@@ -510,3 +510,19 @@ def test_a_failing_compiler_falls_back_to_eager(monkeypatch: pytest.MonkeyPatch,
     start, actions = belief(model, 3), torch.zeros(3, H, A)
     got, _ = fast.imagine_rewards(fast.fused_weights(model), start, actions, None)  # kernels=None: eager
     torch.testing.assert_close(got, model.reward(model.imagine(start, actions, sample=False)), rtol=1e-5, atol=1e-5)
+
+
+@needs_kernels
+def test_the_update_benchmark_counts_an_updates_flops_and_pairs_it_with_both_peaks(tiny_dataset, tmp_path) -> None:  # noqa: ANN001
+    out = tmp_path / "update.json"
+    done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "update_bench.py"), "--data", str(tiny_dataset),
+                           "--preset", "tiny", "--pairs", "2", "--json", str(out)], capture_output=True, text=True,
+                          timeout=HANG_S, cwd=ROOT)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    import json
+
+    r = json.loads(out.read_text())
+    assert r["flops_per_update"] == sum(r["flops_by_op"].values()) > 0
+    assert {"aten.mm", "aten.addmm"} & set(r["flops_by_op"]), r["flops_by_op"]
+    assert r["fraction_of_fma_peak_spread"]["pairs"] == r["fraction_of_sgemm_peak_spread"]["pairs"] == 2
+    assert r["fraction_of_fma_peak"] > 0 and r["fraction_of_sgemm_peak"] > 0

@@ -1,0 +1,108 @@
+"""A model update's FLOPs and its fraction of the machine's peak, paired and interleaved in one run (issue 37).
+
+    python benchmarks/update_bench.py --data DATA --json benchmarks/update-cost/epyc-zen4.json
+
+DATA is an episode store (e.g. ``collect_data.py --task cheetah-run --episodes 6 --out DATA``). At ``--preset``
+(default cpu) one training update (``training.train_step``: the ELBO's forward and backward and Adam, on a batch
+of the preset's B x L) is counted once with ``torch.utils.flop_counter.FlopCounterMode`` (matmul FLOPs, 2 per
+multiply-add: the elementwise work is left out, so the fraction is a lower bound). Then each update is timed
+next to a slice of the FMA peak (``kernels.c``'s ``fma_peak`` at the kernels' vector width) and next to a slice
+of torch's sgemm, in ABBA order, as ``bench_planner.py`` pairs the planner: the medians of the per-pair ratios
+are ``fraction_of_fma_peak`` and ``fraction_of_sgemm_peak``. One torch thread unless ``--threads``.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import sys
+from pathlib import Path
+
+from world_model import cli as _cli  # first: sets MUJOCO_GL before mujoco is imported
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = _cli.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", type=Path, required=True, help="an episode store (collect_data.py's --out)")
+    p.add_argument("--json", type=Path, required=True, help="where the results go (written atomically)")
+    p.add_argument("--preset", choices=("cpu", "planet", "tiny"), default="cpu", help="model and batch (cpu)")
+    p.add_argument("--pairs", type=_cli.positive_int, default=30, help="timed updates, each paired (default 30)")
+    p.add_argument("--threads", type=_cli.positive_int, default=1, help="torch threads (default 1)")
+    p.add_argument("--seed", type=_cli.nonnegative_int, default=0)
+    args = p.parse_args(argv)
+    _cli.check_out(args.json.parent, "--json", args.json)
+
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from data.sampler import SequenceSampler
+    from data.store import DatasetError, EpisodeStore
+    from world_model.bench import planner_bench as pb
+    from world_model.learned import ckernels
+    from world_model.learned.training import train_step
+    from world_model.learned.training_run import new_run
+    from world_model.presets import PRESETS
+
+    torch.set_num_threads(args.threads)
+    try:
+        store = EpisodeStore.open(args.data)
+    except DatasetError as e:
+        raise _cli.dataset_error(e, args.data) from None
+    preset = PRESETS[args.preset]
+    spec = store.meta.spec
+    observations = [store.load(i)["obs"] for i in store.indices()] if spec.obs_kind == "proprio" else []
+    run = new_run(preset.model, preset.train, spec, args.seed, torch.device("cpu"), observations)
+    try:
+        sampler = SequenceSampler(store, preset.train.batch, preset.train.length, seed=args.seed)
+    except ValueError as e:
+        raise _cli.UsageError(f"--data {args.data}: {e}") from None
+
+    def update() -> None:
+        train_step(run.model, run.optimizer, sampler.sample(), run.config, run.generator)
+
+    for _ in range(3):  # warm-up: Adam's state, the allocator
+        update()
+    counter = FlopCounterMode(display=False)
+    with counter:
+        update()
+    flops = int(counter.get_total_flops())
+    by_op = {str(k): int(v) for k, v in counter.get_flop_counts().get("Global", {}).items()}
+    fma = pb.fma_slice(seconds=0.1, threads=args.threads)
+    if fma is None:
+        raise _cli.RunError(f"the C kernels are not available here ({ckernels.why_not()}); the FMA peak needs them")
+    sgemm = pb.peak_slice(seconds=0.1)
+    clock = "cpu" if args.threads == 1 else "wall"
+    fma_pairs = pb.paired(update, fma, args.pairs)
+    sgemm_pairs = pb.paired(update, sgemm, args.pairs)
+    to_fma = [flops / a.get(clock) / (fma.flops / b.get(clock)) for a, b in fma_pairs]
+    to_sgemm = [flops / a.get(clock) / (sgemm.flops / b.get(clock)) for a, b in sgemm_pairs]
+    seconds = sorted(a.get(clock) for a, _ in fma_pairs + sgemm_pairs)
+    result = {
+        "preset": args.preset, "batch": preset.train.batch, "length": preset.train.length, "task": spec.task,
+        "flops_per_update": flops, "flops_by_op": by_op,
+        "update_s_median": seconds[len(seconds) // 2], "updates_per_s": 1 / seconds[len(seconds) // 2],
+        "update_gflops_median": flops / seconds[len(seconds) // 2] / 1e9,
+        "fraction_of_fma_peak": pb.spread(to_fma)["median"], "fraction_of_fma_peak_spread": pb.spread(to_fma),
+        "fraction_of_sgemm_peak": pb.spread(to_sgemm)["median"],
+        "fraction_of_sgemm_peak_spread": pb.spread(to_sgemm),
+        "fma_peak_gflops_median": pb.spread([fma.flops / b.get(clock) / 1e9 for _, b in fma_pairs])["median"],
+        "sgemm_peak_gflops_median": pb.spread([sgemm.flops / b.get(clock) / 1e9 for _, b in sgemm_pairs])["median"],
+        "method": "matmul FLOPs of one train_step (FlopCounterMode, forward + backward); each update timed next to "
+                  "an FMA-peak slice and an sgemm slice (ABBA), median of the per-pair ratios",
+        "settings": {"threads": args.threads, "clock": clock, "pairs": args.pairs, "seed": args.seed,
+                     "cpu": ckernels.cpu_model(), "cpu_simd": ckernels.simd_flags(),
+                     "kernel_build": ckernels.build_info(), "torch": torch.__version__,
+                     "python": platform.python_version(), "loadavg_end": os.getloadavg(),
+                     "command": "python benchmarks/update_bench.py "
+                                + " ".join(sys.argv[1:] if argv is None else argv)},
+    }  # fmt: skip
+    _cli.atomic_write_json(args.json, result)
+    print(f"{spec.task} {args.preset}: {flops / 1e9:.3f} GFLOP per update, {result['updates_per_s']:.1f} updates/s, "
+          f"{result['update_gflops_median']:.1f} GFLOP/s = {result['fraction_of_fma_peak']:.3f} of the FMA peak "
+          f"({result['fma_peak_gflops_median']:.1f}), {result['fraction_of_sgemm_peak']:.3f} of sgemm's "
+          f"({result['sgemm_peak_gflops_median']:.1f}) -> {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    _cli.run_main(main)
