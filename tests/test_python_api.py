@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
@@ -10,6 +11,8 @@ from pathlib import Path
 
 import pytest
 from conftest import HANG_S, ROOT, run_script
+
+from world_model.online.loop import PHASES
 
 TINY = {"preset": "tiny", "episode_steps": 160, "seed_episodes": 2, "updates_per_episode": 8, "eval_every": 480}
 FLAGS = ["--task", "cartpole-swingup", "--preset", "tiny", "--episode-steps", 160, "--seed-episodes", 2,
@@ -57,11 +60,23 @@ def test_the_loop_steps_from_python_as_the_job_runs_it(tmp_path: Path) -> None:
         row = loop.episode()
         assert row["episodes"] == 3 and loop.step == 8 and "loss" in row
         assert loop.run().env_steps == 480 and loop.done
+        first = json.loads((tmp_path / "py" / "profile.json").read_text())
         again = api.online_loop("cartpole-swingup", tmp_path / "py", 800, log=lambda line: None, **TINY)
         result = again.run()
     finally:
         torch.set_num_threads(threads)
     assert (result.episodes, result.updates) == (5, 24)
+    # Where the time went, summed over both loops: every phase, the second loop's on top of the first's.
+    prof = json.loads((tmp_path / "py" / "profile.json").read_text())
+    assert list(prof["seconds"]) == list(PHASES) and prof["updates"] == 24 and prof["episodes"] == 5
+    assert all(prof["seconds"][k] > first["seconds"][k] > 0 for k in ("updates", "train_planning", "train_env"))
+    assert sum(prof["seconds"].values()) <= prof["wall_s"] + 0.1
+    table = tmp_path / "profile-table.json"
+    done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "loop_profile.py"), str(tmp_path / "py"),
+                           "--json", str(table)], capture_output=True, text=True, cwd=ROOT, timeout=HANG_S)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    row = json.loads(table.read_text())["runs"][0]
+    assert row["task"] == "cartpole-swingup" and row["preset"] == "tiny" and abs(sum(row["share"].values()) - 1) < 1e-3
     strip = lambda out: [{k: v for k, v in r.items() if k != "wall_s"} for r in api.read_curve(out / "curve.csv")]  # noqa: E731
     assert strip(tmp_path / "py") == strip(tmp_path / "job")
     a, b = EpisodeStore.open(tmp_path / "job" / "data"), EpisodeStore.open(tmp_path / "py" / "data")

@@ -1,6 +1,7 @@
 """CI from a clean clone with one core kept busy: does the suite stay green when it cannot have the machine?
 
     python benchmarks/ci/busy_core.py --commit REV --out benchmarks/ci/busy-core-1.json
+    python benchmarks/ci/busy_core.py --commit REV --out benchmarks/ci/ci-epyc-zen4-idle.json --spin 0
 
 Clones this repository at REV into a temporary folder, starts one process that spins on a core for the
 whole run (a CPU-bound loop at normal priority, as a training run beside the tests would be), runs
@@ -54,6 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--commit", required=True, help="the revision to clone and test")
     p.add_argument("--out", required=True, type=Path, help="the JSON record to write")
     p.add_argument("--log", type=Path, default=None, help="where to keep .ci/run's output (default: beside OUT)")
+    p.add_argument("--spin", type=int, default=1, help="processes spinning on a core each (default 1; 0: idle)")
     args = p.parse_args(argv)
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", args.commit], capture_output=True,
                             text=True)
@@ -65,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     clone = work / "clone"
     subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True)
     subprocess.run(["git", "-C", str(clone), "checkout", "-q", args.commit], check=True)
-    spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.spin)]
     load0, t0 = os.getloadavg(), time.monotonic()
     try:
         env = {**os.environ, "PYTEST_ADDOPTS": "--durations=25"}
@@ -73,15 +75,16 @@ def main(argv: list[str] | None = None) -> int:
             ci = subprocess.run(["bash", ".ci/run"], cwd=clone, stdout=log, stderr=subprocess.STDOUT, env=env)
         rc = ci.returncode
     finally:
-        spinner.kill()
-        spinner.wait()
+        for spinner in spinners:
+            spinner.kill()
+            spinner.wait()
     wall, load1 = time.monotonic() - t0, os.getloadavg()
     shutil.rmtree(work, ignore_errors=True)
     record = {
-        "command": f"python benchmarks/ci/busy_core.py --commit {args.commit} --out {args.out}",
+        "command": f"python benchmarks/ci/busy_core.py --commit {args.commit} --out {args.out} --spin {args.spin}",
         "commit": commit.stdout.strip(), "cpu": cpu(),
-        "load": "one process spinning on a core throughout (python -c 'while True: pass'), beside .ci/run's two "
-                "pytest workers",
+        "load": (f"{args.spin} process(es) spinning on a core each throughout (python -c 'while True: pass'), beside "
+                 ".ci/run's two pytest workers" if args.spin else "none of this command's beside .ci/run"),
         "load_average_start": [round(x, 2) for x in load0], "load_average_end": [round(x, 2) for x in load1],
         "rc": rc, "wall_s": round(wall, 1), "pytest_command": "python -m pytest -q -n 2 --durations=25",
         **summary(log_path.read_text()),

@@ -35,7 +35,7 @@ _P, _I, _F = ctypes.c_void_p, ctypes.c_int64, ctypes.c_float
 
 
 #: How much slower planning is in eager torch than with the kernels (BENCHMARKS.md, "Planner speed": the
-#: AVX-512 Xeons; about the same speed on an AVX2 Zen 3).
+#: AVX-512 Xeons; 1.2-1.4x on an AVX2 Zen 3).
 EAGER_SLOWDOWN = "about 1.4-1.7x"
 
 #: Reward head layers the C imagination takes (``MAX_HEAD`` in kernels.c).

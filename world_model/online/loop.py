@@ -16,8 +16,11 @@ continues bit for bit: every episode, planner and batch is seeded by (seed, its 
 
 from __future__ import annotations
 
+import json
 import time
-from collections.abc import Callable
+from collections import defaultdict
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,6 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from data import atomic
 from data.collect import episode_seeds, random_policy, run_episode
 from data.sampler import SequenceSampler
 from data.store import EpisodeStore
@@ -40,6 +44,10 @@ from world_model.online.curve import CURVE, read_curve, write_curve
 from world_model.recording import Recorder
 
 CHECKPOINT = "latest.pt"
+PROFILE = "profile.json"
+"""Seconds per phase of the loop, summed over the run's processes (written after every episode)."""
+PHASES = ("seed_env", "seed_policy", "train_env", "train_planning", "updates", "held_out_check", "eval_env",
+          "eval_planning", "writing")  # fmt: skip
 EVAL_INDEX = 1_000_000
 """Evaluation episode k of dataset position pos has index EVAL_INDEX + pos: seeds of its own."""
 
@@ -53,11 +61,15 @@ class LoopState:
     None for a new run: the model is then built after the seed episodes."""
     rows: list[dict[str, Any]] = field(default_factory=list)
     """The curve so far (``curve.csv``'s rows); rows of episodes a kill lost are dropped when the loop starts."""
+    seconds: dict[str, float] = field(default_factory=dict)
+    """Seconds per phase (``PHASES``) so far, earlier processes included (``profile.json``)."""
 
     @classmethod
     def of(cls, out: Path, run: TrainingRun | None) -> LoopState:
         """The state of the run folder ``out`` with its checkpoint's ``run`` (None if it has none)."""
-        return cls(run, [dict(r) for r in read_curve(Path(out) / CURVE)])
+        profile = Path(out) / PROFILE
+        seconds = json.loads(profile.read_text()).get("seconds", {}) if profile.exists() else {}
+        return cls(run, [dict(r) for r in read_curve(Path(out) / CURVE)], {k: float(v) for k, v in seconds.items()})
 
 
 @dataclass(frozen=True)
@@ -106,6 +118,8 @@ class OnlineLoop:
         self.state = state if state is not None else LoopState()
         self.should_stop, self.progress, self.log = should_stop, progress, log
         self.rows = self.state.rows
+        self.seconds: defaultdict[str, float] = defaultdict(float, self.state.seconds)
+        """Seconds per phase (``PHASES``): where the run's time goes (a kill loses those since the last episode)."""
         self.wall_before = float(self.rows[-1]["wall_s"]) if self.rows else 0.0
         self._wall0 = time.perf_counter()
         self.model: Any = None  # built by start(), after the seed episodes
@@ -133,6 +147,14 @@ class OnlineLoop:
         """Wall seconds of the run so far, earlier processes included."""
         return round(self.wall_before + time.perf_counter() - self._wall0, 1)
 
+    @contextmanager
+    def _timed(self, phase: str) -> Iterator[None]:
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[phase] += time.perf_counter() - t
+
     # ------------------------------------------------------------------------------------------------ steps
 
     def start(self) -> None:
@@ -145,7 +167,9 @@ class OnlineLoop:
         S = cfg.seed_episodes
         while store.num_episodes < S:
             i = store.num_episodes
-            store.append(self._play(random_policy(env, episode_seeds(cfg.seed, i)[1]), i))
+            episode = self._play(random_policy(env, episode_seeds(cfg.seed, i)[1]), i, phase="seed")
+            with self._timed("writing"):
+                store.append(episode)
         self.progress(self)
         spec = store.meta.spec
         run = self.state.run
@@ -173,8 +197,9 @@ class OnlineLoop:
         self.model.eval()
         index = self.store.num_episodes
         agent = LatentAgent(self.model, self._planner(index, self.config.noise), seed=index)
-        episode = self._play(agent, index, record=True)
-        self.store.append(episode)
+        episode = self._play(agent, index, record=True, phase="train")
+        with self._timed("writing"):
+            self.store.append(episode)
         return self._record(index, episode)
 
     def run(self) -> LoopResult:
@@ -193,20 +218,24 @@ class OnlineLoop:
         """Train to (j + 1)·C updates and save; raises KeyboardInterrupt (after saving) when told to stop."""
         cfg, C = self.config, self.config.updates_per_episode
         if self.step == j * C and j > 0:  # the newest episode is not trained on yet: a held-out check
-            newest = self.store.indices()[-1]
-            held = SequenceSampler(self.store, self.train_config.batch, self.train_config.length, seed=cfg.seed + j,
-                                   episodes=[newest])  # fmt: skip
-            self.last.update({k: v for k, v in evaluate(self.model, [held.sample()], self.reward_const,
-                                                        self.train_config).items() if k == "val_reward_mse_openloop"})
+            with self._timed("held_out_check"):
+                newest = self.store.indices()[-1]
+                held = SequenceSampler(self.store, self.train_config.batch, self.train_config.length,
+                                       seed=cfg.seed + j, episodes=[newest])  # fmt: skip
+                self.last.update({k: v for k, v in evaluate(self.model, [held.sample()], self.reward_const,
+                                                            self.train_config).items()
+                                  if k == "val_reward_mse_openloop"})  # fmt: skip
         self.model.train()
-        batches = BlockSeededBatches(self.sampler, cfg.seed, C, start=self.step)
-        result = train(self.model, self.adam, batches, self.train_config, steps=(j + 1) * C, start_step=self.step,
-                       generator=self.generator, should_stop=self.should_stop)  # fmt: skip
+        with self._timed("updates"):
+            batches = BlockSeededBatches(self.sampler, cfg.seed, C, start=self.step)
+            result = train(self.model, self.adam, batches, self.train_config, steps=(j + 1) * C,
+                           start_step=self.step, generator=self.generator, should_stop=self.should_stop)  # fmt: skip
         self.step = result.step
         self.last.update(loss=float(result.last.get("loss", float("nan"))))
         self.rec.log_train(self.step, {k: v for k, v in self.last.items() if isinstance(v, float)},
                            env_step=self.store.num_env_steps)  # fmt: skip
-        self.save()
+        with self._timed("writing"):
+            self.save()
         if result.stopped:
             raise KeyboardInterrupt
 
@@ -226,13 +255,30 @@ class OnlineLoop:
                              high=env.action_high, seed=s, device=self.device, **plan.options)  # fmt: skip
         return MPC(opt, warm_start=plan.warm_start, noise_std=noise, seed=s + 1)
 
-    def _play(self, policy: Any, index: int, record: bool = False) -> dict[str, np.ndarray]:
-        """One episode; with ``record`` its planning is logged on the run's decision/env_step timelines."""
+    def _play(self, policy: Any, index: int, record: bool = False, phase: str = "train") -> dict[str, np.ndarray]:
+        """One episode; with ``record`` its planning is logged on the run's decision/env_step timelines. Its time
+        goes to ``{phase}_planning`` (``_policy`` for the random seed episodes), the policy's calls, and
+        ``{phase}_env``, the rest (the environment's steps)."""
+        start, acting = time.perf_counter(), [0.0]
+        try:
+            return self._episode(policy, index, record, acting)
+        finally:
+            self.seconds[f"{phase}_planning" if phase != "seed" else "seed_policy"] += acting[0]
+            self.seconds[f"{phase}_env"] += time.perf_counter() - start - acting[0]
+
+    def _episode(self, policy: Any, index: int, record: bool, acting: list[float]) -> dict[str, np.ndarray]:
         env, rec, repeat = self.env, self.rec, self.env.action_repeat
         first = self.store.num_steps  # decisions of the dataset so far: the timelines never restart
         t = [0]
 
         def act(obs: np.ndarray) -> np.ndarray:
+            t0 = time.perf_counter()
+            try:
+                return decide(obs)
+            finally:
+                acting[0] += time.perf_counter() - t0
+
+        def decide(obs: np.ndarray) -> np.ndarray:
             if self.should_stop():
                 raise KeyboardInterrupt  # abandon the unfinished episode; everything before it is saved
             if not record or not rec.enabled:
@@ -268,12 +314,16 @@ class OnlineLoop:
                 self.model.eval()
                 eval_index = EVAL_INDEX + pos
                 agent = LatentAgent(self.model, self._planner(eval_index, 0.0), seed=eval_index)
-                row["eval_return"] = round(float(self._play(agent, eval_index)["reward"].sum()), 2)
+                row["eval_return"] = round(float(self._play(agent, eval_index, phase="eval")["reward"].sum()), 2)
                 self.rec.log_eval(env_steps, row["eval_return"])
                 self.log(f"env step {env_steps}: eval return {row['eval_return']:.1f}")
         row["wall_s"] = self.wall()
         self.rec.log_eval(env_steps, row["train_return"], name="train_return")
         self.rows.append(row)
-        write_curve(self.out, self.rows)
+        with self._timed("writing"):
+            write_curve(self.out, self.rows)
+        atomic.write_json(self.out / PROFILE, {"seconds": {k: round(self.seconds[k], 3) for k in PHASES},
+                                               "wall_s": row["wall_s"], "env_steps": env_steps,
+                                               "episodes": pos + 1, "updates": self.step})  # fmt: skip
         self.progress(self)
         return row
