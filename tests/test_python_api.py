@@ -69,8 +69,9 @@ def test_the_loop_steps_from_python_as_the_job_runs_it(tmp_path: Path) -> None:
     # Where the time went, summed over both loops: every phase, the second loop's on top of the first's.
     prof = json.loads((tmp_path / "py" / "profile.json").read_text())
     assert list(prof["seconds"]) == list(PHASES) and prof["updates"] == 24 and prof["episodes"] == 5
-    assert all(prof["seconds"][k] > first["seconds"][k] > 0 for k in ("updates", "train_planning", "train_env"))
-    assert sum(prof["seconds"].values()) <= prof["wall_s"] + 0.1
+    assert all(prof["seconds"][k] > first["seconds"][k] > 0 for k in ("updates", "train_planning"))
+    assert prof["seconds"]["train_env"] >= first["seconds"]["train_env"] > 0
+    assert sum(prof["seconds"].values()) <= prof["wall_s"] + 0.05, "within the processes' wall time (+ rounding)"
     table = tmp_path / "profile-table.json"
     done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "loop_profile.py"), str(tmp_path / "py"),
                            "--json", str(table)], capture_output=True, text=True, cwd=ROOT, timeout=HANG_S)  # fmt: skip

@@ -63,13 +63,16 @@ class LoopState:
     """The curve so far (``curve.csv``'s rows); rows of episodes a kill lost are dropped when the loop starts."""
     seconds: dict[str, float] = field(default_factory=dict)
     """Seconds per phase (``PHASES``) so far, earlier processes included (``profile.json``)."""
+    profiled_s: float = 0.0
+    """The wall seconds those phases fall in: each process's, from the loop's construction to its last write."""
 
     @classmethod
     def of(cls, out: Path, run: TrainingRun | None) -> LoopState:
         """The state of the run folder ``out`` with its checkpoint's ``run`` (None if it has none)."""
-        profile = Path(out) / PROFILE
-        seconds = json.loads(profile.read_text()).get("seconds", {}) if profile.exists() else {}
-        return cls(run, [dict(r) for r in read_curve(Path(out) / CURVE)], {k: float(v) for k, v in seconds.items()})
+        path = Path(out) / PROFILE
+        profile = json.loads(path.read_text()) if path.exists() else {}
+        seconds = {k: float(v) for k, v in profile.get("seconds", {}).items()}
+        return cls(run, [dict(r) for r in read_curve(Path(out) / CURVE)], seconds, float(profile.get("wall_s", 0.0)))
 
 
 @dataclass(frozen=True)
@@ -322,8 +325,10 @@ class OnlineLoop:
         self.rows.append(row)
         with self._timed("writing"):
             write_curve(self.out, self.rows)
+        # Its own clock, not the row's: the phases of every process fall within it, the last write included.
+        wall = self.state.profiled_s + time.perf_counter() - self._wall0
         atomic.write_json(self.out / PROFILE, {"seconds": {k: round(self.seconds[k], 3) for k in PHASES},
-                                               "wall_s": row["wall_s"], "env_steps": env_steps,
+                                               "wall_s": round(wall, 3), "env_steps": env_steps,
                                                "episodes": pos + 1, "updates": self.step})  # fmt: skip
         self.progress(self)
         return row
