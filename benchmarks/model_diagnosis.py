@@ -35,7 +35,6 @@ def run(model_dir: Path, episodes: int, preset: str | None, particles: int, tail
     from planner import make_optimizer
     from planner.mpc import MPC
     from world_model.agents.agent import LatentAgent
-    from world_model.api import run_plan
     from world_model.learned import diagnosis
     from world_model.learned.checkpoint import load_model, read_checkpoint
     from world_model.learned.training import TrainConfig
@@ -52,11 +51,8 @@ def run(model_dir: Path, episodes: int, preset: str | None, particles: int, tail
                               f"give fewer")  # fmt: skip
     payload = read_checkpoint(model_dir)
     extra = dict(payload.get("extra") or {})
+    p, _ = PlanConfig.of_model(extra, preset, "cem", horizon)  # the loop's own horizon and budget, as run_mpc's
     preset = preset or (extra.get("preset") if extra.get("preset") in PRESETS else "cpu")
-    if preset == extra.get("preset", "cpu"):  # the loop's own horizon and budget, as run_mpc plans it by default
-        p = run_plan({**extra, "preset": preset}, "cem", horizon)
-    else:
-        p = PlanConfig.from_preset(PRESETS[preset].planner, "cem", horizon)
     opt = make_optimizer("cem", shape=(p.horizon, *env.action_shape), low=env.action_low, high=env.action_high,
                          seed=seed, **p.options)  # fmt: skip
     agent = LatentAgent(model, MPC(opt, warm_start=p.warm_start, seed=seed), seed=seed)

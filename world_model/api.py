@@ -18,7 +18,6 @@ optimizer is the loop's. ``planner.make_optimizer`` and ``planner.optimize`` sea
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -29,9 +28,8 @@ from data.envs import make_env
 from data.store import DatasetMeta, EpisodeStore
 from planner import OPTIMIZERS, make_optimizer, optimize
 from planner.mpc import MPC
-from planner.presets import SHARED_OPTIONS
 from world_model.agents.agent import LatentAgent
-from world_model.agents.episodes import episode_seed
+from world_model.agents.episodes import EpisodeConfig, play_episodes
 from world_model.learned.checkpoint import load_run, read_checkpoint
 from world_model.learned.fit import FitConfig, FitState, fit
 from world_model.learned.training import TrainResult
@@ -40,7 +38,7 @@ from world_model.online import LoopConfig, LoopState, OnlineLoop, PlanConfig, re
 from world_model.presets import PRESETS
 
 __all__ = ["OPTIMIZERS", "collect", "load_agent", "make_env", "make_optimizer", "online_loop", "optimize", "play",
-           "read_curve", "run_plan", "train_model"]  # fmt: skip
+           "read_curve", "train_model"]  # fmt: skip
 
 
 def collect(env: Any, data: str | Path, episodes: int, seed: int = 0) -> EpisodeStore:
@@ -54,43 +52,27 @@ def collect(env: Any, data: str | Path, episodes: int, seed: int = 0) -> Episode
     return store
 
 
-def run_plan(extra: dict[str, Any], optimizer: str | None = None, horizon: int | None = None,
-             **budget: int) -> PlanConfig:  # fmt: skip
-    """How a trained model plans: its loop's optimizer, horizon and budget (a checkpoint's ``extra``), or the
-    preset's budget for another ``optimizer``; ``horizon`` and ``budget`` override either."""
-    preset = PRESETS[extra.get("preset", "cpu")].planner
-    optimizer = optimizer or extra.get("optimizer", "cem")
-    if optimizer == extra.get("optimizer", "cem"):
-        own = {k: int(v) for k, v in extra.get("plan_options", {}).items() if k in SHARED_OPTIONS}
-        preset = replace(preset, horizon=int(extra.get("horizon", preset.horizon)), **own)
-    return PlanConfig.from_preset(preset, optimizer, horizon, **budget)
-
-
 def load_agent(model: str | Path, env: Any, *, optimizer: str | None = None, horizon: int | None = None,
                seed: int = 0, noise: float = 0.0, device: str = "cpu", **budget: int) -> LatentAgent:  # fmt: skip
     """A trained model (a run folder or a shipped weights-only one) as an agent for ``env``: ``agent(obs) ->
-    action``, planning every decision through the model (``run_plan``); ``agent.reset()`` between episodes.
+    action``, planning every decision through the model as run-mpc would with the same flags
+    (``PlanConfig.of_model``: the loop's own optimizer and budget by default); ``agent.reset()`` between episodes.
 
     Raises:
         world_model.learned.checkpoint.CheckpointError: no model there, or one for another task.
         ValueError: an unknown optimizer, or a budget option it does not take.
     """
     rssm, _, extra = load_run(model, env.task, tuple(env.obs_shape), device)
-    plan = run_plan(extra, optimizer, horizon, **budget)
+    plan, _ = PlanConfig.of_model(extra, None, optimizer, horizon, **budget)
     opt = make_optimizer(plan.optimizer, shape=(plan.horizon, *env.action_shape), low=env.action_low,
                          high=env.action_high, seed=seed, device=device, **plan.options)  # fmt: skip
     return LatentAgent(rssm, MPC(opt, warm_start=plan.warm_start, noise_std=noise, seed=seed), seed=seed)
 
 
 def play(env: Any, agent: Any, episodes: int = 1, seed: int = 0) -> list[float]:
-    """The returns of ``episodes`` episodes of ``agent`` (reset before each) in ``env``, episode k started from
-    the reset run-mpc gives it (``agents.episodes.episode_seed``)."""
-    returns = []
-    for k in range(episodes):
-        if hasattr(agent, "reset"):
-            agent.reset()
-        returns.append(float(run_episode(env, agent, seed=episode_seed(seed, k))["reward"].sum()))
-    return returns
+    """The returns of ``episodes`` episodes of ``agent`` (``load_agent``'s) in ``env``: run-mpc's episode loop
+    (``agents.episodes.play_episodes``), so the same model, flags and seed give run-mpc's returns."""
+    return play_episodes(agent, agent.mpc, env, EpisodeConfig(episodes, seed)).returns
 
 
 def train_model(data: str | Path, out: str | Path, steps: int, *, preset: str = "cpu", seed: int = 0,
@@ -128,7 +110,7 @@ def online_loop(task: str, out: str | Path, env_steps: int, *, preset: str = "cp
     if (out / "latest.pt").exists():
         payload = read_checkpoint(out / "latest.pt")
         run = resume_run(payload, out / "latest.pt", torch.device(device))
-        plan = run_plan(payload["extra"])
+        plan = PlanConfig.of_run(payload["extra"], PRESETS[preset].planner, optimizer)
     return OnlineLoop(env, store, out, model_config=PRESETS[preset].model, train_config=PRESETS[preset].train,
                       plan=plan, loop=LoopConfig(env_steps, seed=seed, **schedule), preset=preset, device=device,
                       state=LoopState.of(out, run), log=log)  # fmt: skip

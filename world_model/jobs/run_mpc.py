@@ -13,7 +13,6 @@ OUT/recording.rrd (``--rerun``).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 from pathlib import Path
 from typing import Any
@@ -106,25 +105,19 @@ def build_planner(args: argparse.Namespace, action_shape: tuple[int, ...], low: 
     """
     from planner import OPTIMIZERS, make_optimizer
     from planner.mpc import MPC
-    from planner.presets import SHARED_OPTIONS, options_for
-    from world_model.presets import PRESETS
+    from planner.presets import SHARED_OPTIONS
+    from world_model.online import PlanConfig
 
     if args.optimizer not in OPTIMIZERS:
         raise UsageError(f"--optimizer: unknown {args.optimizer!r}; choose from: {', '.join(OPTIMIZERS)}")
-    preset = PRESETS[args.preset].planner
-    from_run = (trained is not None and trained.get("preset") == args.preset
-                and trained.get("optimizer", "cem") == args.optimizer)
-    if from_run:
-        budget = {k: int(v) for k, v in trained.get("plan_options", {}).items() if k in SHARED_OPTIONS}
-        preset = dataclasses.replace(preset, horizon=int(trained.get("horizon", preset.horizon)), **budget)
     given = {k: getattr(args, k) for k in SHARED_OPTIONS if getattr(args, k) is not None}
     given.update(_cli.opt_overrides(args.opt, {k: f"--{k}" for k in (*SHARED_OPTIONS, "horizon")}))
     try:
-        options = options_for(args.optimizer, preset, given)
+        plan, from_run = PlanConfig.of_model(trained or {}, args.preset, args.optimizer, args.horizon, **given)
     except ValueError as e:
         raise UsageError(str(e)) from None
-    horizon = args.horizon or preset.horizon
-    warm = preset.warm_start if args.warm_start is None else args.warm_start == "on"
+    horizon, options = plan.horizon, plan.options
+    warm = plan.warm_start if args.warm_start is None else args.warm_start == "on"
     shape = (horizon, *action_shape)
     try:
         opt = make_optimizer(args.optimizer, shape=shape, low=low, high=high, seed=args.seed, device=args.device,

@@ -82,11 +82,11 @@ def plan_config(args: argparse.Namespace) -> Any:
 def resumed(args: argparse.Namespace, out: Path, spec: Any, plan: Any, device: Any) -> tuple[Any, Any]:
     """The run in OUT/latest.pt and the planner it was trained with; a flag that differs from the run's is
     refused. Runs from before --optimizer, --horizon, --population ... were kept planned with their preset's."""
-    import dataclasses
-
-    from planner.presets import SHARED_OPTIONS, options_for
+    from planner.presets import SHARED_OPTIONS
     from world_model.learned.checkpoint import CheckpointError, check_spec, read_checkpoint
     from world_model.learned.training_run import resume_run
+    from world_model.online import PlanConfig
+    from world_model.presets import PRESETS
 
     ckpt = out / "latest.pt"
     try:
@@ -98,22 +98,17 @@ def resumed(args: argparse.Namespace, out: Path, spec: Any, plan: Any, device: A
     if extra.get("preset") != args.preset:
         raise UsageError(f"--preset {args.preset} differs from the run in {out} ({extra.get('preset')}); "
                          "resume with the same preset")
-    optimizer = extra.get("optimizer", plan.optimizer)
-    _cli.refuse_changed("--optimizer", args.optimizer, optimizer, out)
-    from world_model.presets import PRESETS
-
-    preset = PRESETS[args.preset].planner
-    horizon = int(extra.get("horizon", preset.horizon))
-    options = dict(extra.get("plan_options", options_for(optimizer, preset)))
-    _cli.refuse_changed("--horizon", args.horizon, horizon, out)
+    saved = PlanConfig.of_run(extra, PRESETS[args.preset].planner, plan.optimizer)
+    _cli.refuse_changed("--optimizer", args.optimizer, saved.optimizer, out)
+    _cli.refuse_changed("--horizon", args.horizon, saved.horizon, out)
     for k in SHARED_OPTIONS:
-        _cli.refuse_changed(f"--{k}", getattr(args, k), options.get(k), out)
+        _cli.refuse_changed(f"--{k}", getattr(args, k), saved.options.get(k), out)
     try:
         run = resume_run(payload, ckpt, device, lambda c: _cli.train_config_from_args(args, c, resumed_from=out))
     except CheckpointError as e:
         raise RunError(f"cannot resume from {ckpt}: {e}") from None
     _cli.model_config_from_args(args, run.model_config, resumed_from=out)
-    return run, dataclasses.replace(plan, optimizer=optimizer, horizon=horizon, options=options)
+    return run, saved
 
 
 def progress_bar(bar: Any) -> Any:

@@ -1,9 +1,10 @@
-"""What the online loop is told: its schedule (``LoopConfig``) and how it plans (``PlanConfig``)."""
+"""What the online loop is told: its schedule (``LoopConfig``) and how it plans (``PlanConfig``), and how a trained
+model plans afterwards (``PlanConfig.of_run``, ``PlanConfig.of_model``, from its checkpoint's ``extra``)."""
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 
@@ -58,3 +59,37 @@ class PlanConfig:
         from planner.presets import options_for
 
         return cls(optimizer, horizon or preset.horizon, options_for(optimizer, preset, budget), preset.warm_start)
+
+    @classmethod
+    def of_run(cls, extra: dict[str, Any], preset: Any, optimizer: str = "cem") -> PlanConfig:
+        """The planner a loop ran with, exactly as its checkpoint's ``extra`` keeps it (to resume it); runs from
+        before the optimizer, horizon and budget were kept planned with ``optimizer`` at ``preset``'s budget (a
+        ``PlannerPreset``)."""
+        from planner.presets import options_for
+
+        optimizer = extra.get("optimizer", optimizer)
+        return cls(optimizer, int(extra.get("horizon", preset.horizon)),
+                   dict(extra.get("plan_options", options_for(optimizer, preset))), preset.warm_start)  # fmt: skip
+
+    @classmethod
+    def of_model(cls, extra: dict[str, Any], preset: str | None = None, optimizer: str | None = None,
+                 horizon: int | None = None, **budget: Any) -> tuple[PlanConfig, bool]:  # fmt: skip
+        """How a trained model plans (its checkpoint's ``extra``), and whether with its loop's own budget: at
+        ``preset`` (default the model's own, else ``cpu``) the preset's budget for ``optimizer`` (default the
+        loop's), or, when both are the loop's, the loop's horizon and budget; ``horizon`` and ``budget``
+        override either (run-mpc's flags).
+
+        Raises:
+            KeyError: an unknown preset. ValueError: an unknown optimizer, or a budget option it does not take.
+        """
+        from planner.presets import SHARED_OPTIONS
+        from world_model.presets import PRESETS
+
+        own = extra.get("preset") if extra.get("preset") in PRESETS else "cpu"
+        preset, optimizer = preset or own, optimizer or extra.get("optimizer", "cem")
+        budget_of = PRESETS[preset].planner
+        from_run = extra.get("preset") == preset and extra.get("optimizer", "cem") == optimizer
+        if from_run:
+            kept = {k: int(v) for k, v in extra.get("plan_options", {}).items() if k in SHARED_OPTIONS}
+            budget_of = replace(budget_of, horizon=int(extra.get("horizon", budget_of.horizon)), **kept)
+        return cls.from_preset(budget_of, optimizer, horizon, **budget), from_run
