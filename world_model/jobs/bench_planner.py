@@ -181,7 +181,8 @@ def main(argv: list[str] | None = None) -> int:
         "speedup_vs_plain_loop_n100": median("plain_loop_n100"),
         "paired_spread": {label: pb.spread(v) for label, v in paired_rivals.items()},
         "method": "paired: median over adjacent (planner, peak slice) or (ours, rival) timings; *_best_of: the "
-                  "best planner time over the best peak of two measurements minutes apart (sessions 1-5)",
+                  "best planner time over the best peak of two measurements minutes apart (the only figure before "
+                  "the paired timings)",
         "fraction_of_peak_best_of": gflops / peak_gflops,
         "speedup_vs_torchrl_best_of": ratio(main_s, "torchrl"),
         "speedup_vs_torchrl_n100_best_of": ratio(small_s, "torchrl"),
