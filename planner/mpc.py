@@ -68,11 +68,13 @@ class MPC:
             which is then clipped to the bounds again.
         seed: seeds the exploration noise.
         prior: called at the start of every decision (one environment only): an action sequence
-            ``[H, A]`` (e.g. a policy's rollout from the current state) or None. It becomes the last
-            candidate of the decision's first batch, and families with a data-space mean (CEM, iCEM,
-            MPPI, rank ES) start their distribution there (``Optimizer.start_at``).
-        prior_start: False keeps the prior as a candidate only: the distribution starts where it would
+            ``[H, A]`` (e.g. a policy's rollout from the current state), P of them ``[P, H, A]``, or None.
+            They become the last candidates of the decision's first batch, and families with a data-space
+            mean (CEM, iCEM, MPPI, rank ES) start their distribution at the first (``Optimizer.start_at``).
+        prior_start: False keeps the prior as candidates only: the distribution starts where it would
             without one (the warm start's shifted plan), as TD-MPC2 mixes its policy's samples in.
+        prior_every: the prior's rows go among the candidates of every iteration, not only the first
+            (TD-MPC2's).
     """
 
     def __init__(
@@ -85,6 +87,7 @@ class MPC:
         seed: int = 0,
         prior: Callable[[], Tensor | None] | None = None,
         prior_start: bool = True,
+        prior_every: bool = False,
     ) -> None:
         if envs < 1:
             raise ValueError(f"envs must be >= 1, got {envs}")
@@ -107,7 +110,7 @@ class MPC:
             raise ValueError(f"noise_std must be >= 0, got {noise_std}")
         if prior is not None and envs != 1:
             raise ValueError(f"a prior plans one environment, this MPC plans {envs}")
-        self.prior, self.prior_start = prior, bool(prior_start)
+        self.prior, self.prior_start, self.prior_every = prior, bool(prior_start), bool(prior_every)
         self.envs = envs
         self.iterations = iterations
         self.warm_start = warm_start
@@ -149,7 +152,7 @@ class MPC:
         finite = torch.zeros(self.envs, dtype=torch.bool, device=self.generator.device)  # [E] any finite return?
         prior = self._prior_row()
         for i in range(iterations):
-            candidates, returns = search_step(self.optimizers, fn, [prior] if i == 0 else None)
+            candidates, returns = search_step(self.optimizers, fn, [prior] if i == 0 or self.prior_every else None)
             finite |= torch.isfinite(returns.reshape(self.envs, -1)).any(1).to(finite.device)
             if callback is not None:
                 callback(i, candidates, returns, self._states())
@@ -192,7 +195,7 @@ class MPC:
         return squeeze(action)
 
     def _prior_row(self) -> Tensor | None:
-        """This decision's prior plan ``[H, A]``, clipped, with the optimizer's start moved there (or None)."""
+        """This decision's prior plan ``[H, A]`` (or plans ``[P, H, A]``), clipped, with the optimizer's start moved there (or None)."""
         if self.prior is None:
             return None
         prior = self.prior()
@@ -200,9 +203,11 @@ class MPC:
             return None
         opt = self.optimizers[0]
         prior = opt.clip(torch.as_tensor(prior, dtype=torch.float32, device=opt.device))
-        assert tuple(prior.shape) == opt.shape, f"prior must be {list(opt.shape)}, got {list(prior.shape)}"
+        assert tuple(prior.shape[-2:]) == opt.shape and prior.ndim in (2, 3), (
+            f"prior must be {list(opt.shape)} or [P, {', '.join(map(str, opt.shape))}], got {list(prior.shape)}"
+        )
         if self.prior_start:
-            opt.start_at(prior)
+            opt.start_at(prior if prior.ndim == 2 else prior[0])
         return prior
 
     def _fallback_plans(self) -> Tensor:

@@ -23,14 +23,17 @@ def search_step(opts: Sequence[Optimizer], fn: Callable[[Tensor], Tensor],
     One optimizer: ``fn`` gets its candidates ``[N, *shape]`` and returns ``[N]``. Several (one per
     environment, asking equal populations): ``fn`` gets them stacked, ``[E, N, *shape]``, in one call and
     returns ``[E, N]``, row ``e`` told to optimizer ``e``. ``last_rows[e]`` (``[*shape]``, e.g. a policy's
-    action sequence) replaces optimizer ``e``'s last candidate, evaluated and told like the others (as
+    action sequence, or P of them ``[P, *shape]``) replaces optimizer ``e``'s last candidate (its last P), evaluated and told like the others (as
     TD-MPC2 writes its policy's samples into its candidates). Returns ``(candidates, returns)`` as evaluated.
     """
     asked = [opt.ask() for opt in opts]
     for e, row in enumerate(last_rows or ()):
         if row is not None:
+            rows = row.reshape(-1, *asked[e].shape[1:])
+            if rows.shape[0] > asked[e].shape[0]:
+                raise ValueError(f"{rows.shape[0]} prior rows do not fit a population of {asked[e].shape[0]}")
             asked[e] = asked[e].clone()
-            asked[e][-1] = row
+            asked[e][asked[e].shape[0] - rows.shape[0]:] = rows
     sizes = {c.shape[0] for c in asked}
     if len(sizes) != 1:
         raise RuntimeError(f"the environments' optimizers asked different populations {sorted(sizes)}")

@@ -195,6 +195,8 @@ TRAIN_FLAGS: tuple[tuple[str, Callable[[str], Any], str], ...] = (
      "return of the data's better behaviour)"),
     ("actor_value", one_of("imagined", "data"), "with --actor on, what the value learns: imagined (the actor's "
      "return, Dreamer's) or data (the data's return, which the actor then maximizes, as TD-MPC2's policy)"),
+    ("value_updates", positive_int, "with --q-heads, Q and actor updates per model update (those after the first "
+     "reuse the batch's filtered states)"),
 )
 
 
@@ -210,6 +212,10 @@ def add_train_config_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--actor", choices=("on", "off"), default=None,
                    help="an actor head learned in imagination (Dreamer's); the value head (implied) then learns "
                         "the actor's return (--actor-value), and planning adds the actor's plan as a candidate")
+    g.add_argument("--q-heads", type=q_heads, default=None, metavar="K",
+                   help="K >= 2 Q(s, a) heads of the actor's policy, TD-MPC2's critic (implies --actor on, instead of "
+                        "the value head); planning adds gamma^H Q(s_H, pi(s_H)) and the actor's samples to every "
+                        "iteration (0: none)")
 
 
 def model_config_from_args(args: argparse.Namespace, config: Any, resumed_from: Path | None = None,
@@ -218,20 +224,36 @@ def model_config_from_args(args: argparse.Namespace, config: Any, resumed_from: 
     with ``check``, the flags that need a head checked (``check_value_flags``); resuming (``resumed_from``,
     ``config`` the run's), a value other than the run's is refused."""
     value, actor = getattr(args, "value", None), getattr(args, "actor", None)
-    if actor == "on" and value == "off":
+    heads = getattr(args, "q_heads", None)
+    if heads and value == "on":
+        raise UsageError(f"--q-heads {heads} replaces the value head: drop --value on")
+    if heads and actor == "off":
+        raise UsageError(f"--q-heads {heads} learns the actor's return: drop --actor off (--q-heads implies it)")
+    if actor == "on" and value == "off" and not heads:
         raise UsageError("--actor on needs the value head: drop --value off (--actor on implies --value on)")
     if resumed_from is not None:
-        for flag, given, saved in (("--value", value, config.value), ("--actor", actor, config.actor)):
+        for flag, given, saved in (("--value", value, "on" if config.value else "off"),
+                                   ("--actor", actor, "on" if config.actor else "off"),
+                                   ("--q-heads", heads, config.q_heads)):  # fmt: skip
             if given is not None:
-                refuse_changed(flag, given, "on" if saved else "off", resumed_from)
+                refuse_changed(flag, given, saved, resumed_from)
         return config  # the training flags must match the run's (train_config_from_args), checked when it began
+    if heads:
+        config = dataclasses.replace(config, q_heads=heads, actor=True, value=False)
+    elif heads == 0:
+        config = dataclasses.replace(config, q_heads=0)
     if value is not None:
         config = dataclasses.replace(config, value=value == "on")
-    if actor is not None:
+    if actor is not None and not heads:
         config = dataclasses.replace(config, actor=actor == "on", value=config.value or actor == "on")
     if check:
         check_value_flags(args, config)
     return config
+
+
+def q_heads(text: str) -> int:
+    """argparse type for ``--q-heads``: 0 or an integer >= 2."""
+    return _number(text, int, lambda k: k == 0 or k >= 2, "0 or an integer >= 2")
 
 
 def check_value_flags(args: argparse.Namespace, config: Any) -> None:

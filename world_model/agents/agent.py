@@ -34,31 +34,47 @@ class LatentAgent:
         particles: imagined rollouts per candidate (m), averaged into the return.
         seed: seeds the imagination noise.
         value: with a value head, add V(s_H) to each imagined return (False: the imagined rewards alone).
-        actor: with an actor head, its plan (its mean actions along the prior's mean path from the belief) is
-            a candidate of every decision's first iteration (the search still starts from the warm start).
+        actor: with an actor head, its plans are candidates (the search still starts from the warm start): in a
+            model with Q heads, ``policy_samples`` of them in every iteration (TD-MPC2's); otherwise its mean plan
+            in each decision's first iteration.
+        policy_samples: P, the actor's plans among the candidates of a Q model: its mean plan (its mean actions
+            along the prior's mean path from the belief) and P − 1 with its sampled actions. None: 24 of every
+            512 candidates, TD-MPC2's share (at least 1).
     """
 
     def __init__(self, model: RSSM, mpc: MPC, particles: int = 1, seed: int = 0, value: bool = True,
-                 actor: bool = True) -> None:  # fmt: skip
+                 actor: bool = True, policy_samples: int | None = None) -> None:  # fmt: skip
         self.model, self.mpc, self.particles, self.seed, self.value = model, mpc, particles, seed, value
         self.actor = bool(actor) and model.actor_head is not None
+        every = model.q_ensemble is not None
+        if policy_samples is None:
+            policy_samples = max(1, round(int(mpc.optimizers[0].options.get("population", 1)) * 24 / 512)) if every else 1
+        if policy_samples < 1:
+            raise ValueError(f"policy_samples must be >= 1, got {policy_samples}")
+        self.policy_samples = int(policy_samples)
         if self.actor:
             if mpc.prior is not None:
                 raise ValueError("the MPC has a prior already; an actor-head model plans with its own (actor=False)")
-            mpc.prior, mpc.prior_start = self.actor_plan, False
+            mpc.prior, mpc.prior_start, mpc.prior_every = self.actor_plan, False, every
         self.reset()
 
     @torch.no_grad()
     def actor_plan(self) -> torch.Tensor | None:
-        """``[H, A]``: the actor's mean action at each state of the prior's mean path from the belief."""
+        """``[H, A]``: the actor's mean action at each state of the prior's mean path from the belief; with
+        ``policy_samples`` P > 1, ``[P, H, A]``: that plan first, then P − 1 of its sampled actions."""
         if self.belief is None:
             return None
-        state, actions = self.belief, []
-        for _ in range(self.mpc.shape[0]):
-            action = self.model.policy(state)
-            actions.append(action[0])
+        P, H = self.policy_samples, self.mpc.shape[0]
+        state = LatentState(*(x.expand(P, -1) for x in self.belief))
+        noise = torch.randn((H, P, self.model.action_dim), generator=self._generator, device=self.model.device)
+        noise[:, 0] = 0.0
+        actions = []
+        for t in range(H):
+            action = self.model.policy(state, None if P == 1 else noise[t])
+            actions.append(action)
             state = self.model.prior_step(state, action)
-        return torch.stack(actions)
+        plans = torch.stack(actions, 1)  # [P, H, A]
+        return plans[0] if P == 1 else plans
 
     def reset(self) -> None:
         """Start an episode: the belief is rebuilt from the next (reset) observation."""
@@ -67,6 +83,7 @@ class LatentAgent:
         self._last_action = torch.zeros(1, self.model.action_dim, device=self.model.device)
         self.evaluator: LatentEvaluator | None = None
         self._decision = 0
+        self._generator = torch.Generator(device=self.model.device).manual_seed(self.seed * 1_000_003 + 7)
 
     @torch.no_grad()
     def __call__(self, obs: np.ndarray, callback: Callback | None = None) -> np.ndarray:

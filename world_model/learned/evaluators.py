@@ -41,15 +41,16 @@ class LatentEvaluator:
         state: the belief ``[E]`` (deter ``[E, D]``, stoch ``[E, S]``); E = 1 for one environment.
         horizon: H, steps per candidate.
         particles: m, imagined rollouts per candidate (sampled prior states), averaged.
-        discount: γ; the return is Σ_t γ^t r̂_{t+1} (+ γ^H V(s_H) with a value head).
+        discount: γ; the return is Σ_t γ^t r̂_{t+1} (+ γ^H V(s_H) with a value head, or γ^H Q(s_H, π(s_H)) with Q
+            heads). None: the model's ``planning_discount`` (the Q heads' γ, else 1).
         sample: sample the prior's stochastic state (PlaNet); False follows its mean (needs m = 1).
         seed: seeds the evaluator's own generator for the sampling noise.
         fast: imagine with ``world_model.learned.fast`` (same results up to float rounding); False: ``RSSM.imagine``.
         chunk: rows imagined at a time on the fast path's eager (torch) path (None: all at once).
         kernels: the fast path's C path on the CPU (``world_model.learned.ckernels``): None when it builds here,
             False never (eager torch).
-        value: add γ^H V(s_H), the model's value head at the last imagined state, when the model has one
-            (``RSSMConfig.value``); False scores by the imagined rewards alone.
+        value: add γ^H times the model's ``terminal_value`` at the last imagined state, when it has one (a value
+            head or Q heads); False scores by the imagined rewards alone.
     """
 
     def __init__(
@@ -58,7 +59,7 @@ class LatentEvaluator:
         state: LatentState,
         horizon: int,
         particles: int = 1,
-        discount: float = 1.0,
+        discount: float | None = None,
         sample: bool = True,
         seed: int = 0,
         fast: bool = True,
@@ -70,13 +71,14 @@ class LatentEvaluator:
             raise ValueError(f"horizon and particles must be >= 1, got {horizon}, {particles}")
         if not sample and particles > 1:
             raise ValueError(f"particles={particles} needs sample=True (mean rollouts are all the same)")
+        discount = model.planning_discount if discount is None else discount
         if not 0.0 < discount <= 1.0:
             raise ValueError(f"discount must be in (0, 1], got {discount}")
         self.model = model
         self.state = state
         self.horizon, self.particles, self.discount, self.sample = int(horizon), int(particles), discount, sample
         self.fast, self.chunk, self.kernels = fast, chunk, kernels
-        self.value = bool(value) and model.value_head is not None
+        self.value = bool(value) and model.has_terminal_value
         self.shape: tuple[int, ...] = (self.horizon, model.action_dim)
         self.generator = torch.Generator(device=model.device)
         self.generator.manual_seed(int(seed))
@@ -117,7 +119,7 @@ class LatentEvaluator:
         if self.value:
             assert states is not None
             last = LatentState(states.deter[:, -1], states.stoch[:, -1])
-            per_particle = per_particle + self.discount**H * self.model.value(last).reshape(e, n, m)
+            per_particle = per_particle + self.discount**H * self.model.terminal_value(last).reshape(e, n, m)
         returns = per_particle[..., 0] if m == 1 else per_particle.mean(-1)  # the mean of one is itself
         stderr = per_particle.std(-1, correction=1) / math.sqrt(m) if m > 1 else None
         shown = None

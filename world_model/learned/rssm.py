@@ -33,6 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from world_model.learned.critic import QEnsemble, frozen_copy
 from world_model.learned.networks import (
     ConvDecoder,
     ConvEncoder,
@@ -71,6 +72,12 @@ class RSSMConfig:
     """An actor head π(a | s) (a tanh-squashed diagonal Gaussian, actions in [-1, 1]) learned in imagination, as
     Dreamer's: it maximizes the λ-return of its own imagined rollouts, and the value head (needed) then learns
     the actor's return on those rollouts instead of the data's. Planning adds the actor's plan as a candidate."""
+    q_heads: int = 0
+    """K >= 2: an ensemble of K heads Q(s, a) of the actor's policy, TD-MPC2's critic (``critic``): the actor (needed)
+    maximizes it, and planning scores a plan by its discounted imagined rewards plus γ^H · Q(s_H, π(s_H)), with the
+    actor's samples among the candidates of every iteration. 0: no Q heads."""
+    q_discount: float = 0.99
+    """γ per decision of the Q heads' return, and of the planner's score with them."""
 
 
 class LatentState(NamedTuple):
@@ -149,10 +156,18 @@ class RSSM(nn.Module):
         depth: int = 32,
         value: bool = False,
         actor: bool = False,
+        q_heads: int = 0,
+        q_discount: float = 0.99,
     ) -> None:
         super().__init__()
-        if actor and not value:
-            raise ValueError("an actor head needs the value head (value=True): it maximizes the value's λ-return")
+        if q_heads and not actor:
+            raise ValueError(f"Q heads (q_heads={q_heads}) need the actor head (actor=True): they learn its return")
+        if q_heads and value:
+            raise ValueError("a model has either the value head or Q heads (value=False with q_heads > 0)")
+        if actor and not (value or q_heads):
+            raise ValueError("an actor head needs the value head (value=True) or Q heads: it maximizes their return")
+        if not 0.0 < q_discount <= 1.0:
+            raise ValueError(f"q_discount must be in (0, 1], got {q_discount}")
         if obs_kind not in OBS_KINDS:
             raise ValueError(f"obs_kind must be one of {OBS_KINDS}, got {obs_kind!r}")
         obs_shape = tuple(int(s) for s in obs_shape)
@@ -184,13 +199,19 @@ class RSSM(nn.Module):
         # Last, so that the other layers draw the same initial weights with or without it.
         self.value_head: nn.Module | None = mlp(feat, hidden, layers, 1) if value else None
         self.actor_head: nn.Module | None = mlp(feat, hidden, layers, 2 * self.action_dim) if actor else None
+        self.q_discount = float(q_discount)
+        self.q_ensemble: QEnsemble | None = None
+        self.q_target: nn.Module | None = None  # the slow copy the targets come from (``critic.polyak``)
+        if q_heads:
+            self.q_ensemble = QEnsemble(feat, self.action_dim, hidden, layers, int(q_heads))
+            self.q_target = frozen_copy(self.q_ensemble)
 
     @classmethod
     def from_config(cls, config: RSSMConfig, obs_kind: str, obs_shape: tuple[int, ...], action_dim: int) -> RSSM:
         return cls(
             obs_kind, obs_shape, action_dim, deter=config.deter, stoch=config.stoch, hidden=config.hidden,
             layers=config.layers, min_std=config.min_std, embed=config.embed, depth=config.depth, value=config.value,
-            actor=config.actor,
+            actor=config.actor, q_heads=config.q_heads, q_discount=config.q_discount,
         )  # fmt: skip
 
     @property
@@ -241,6 +262,30 @@ class RSSM(nn.Module):
             raise ValueError("this RSSM has no value head (RSSMConfig.value=False)")
         return self.value_head(states.features()).squeeze(-1)
 
+    def q(self, states: LatentState, action: Tensor, target: bool = False) -> Tensor:
+        """Every head's Q ``[K, *B]`` of ``action [*B, A]`` in ``states [*B]`` (``target``: the slow copy's)."""
+        heads = self.q_target if target else self.q_ensemble
+        if heads is None:
+            raise ValueError("this RSSM has no Q heads (RSSMConfig.q_heads=0)")
+        return heads(states.features(), action)
+
+    @property
+    def has_terminal_value(self) -> bool:
+        """Whether planning can add a value at the horizon's end (a value head or Q heads)."""
+        return self.value_head is not None or self.q_ensemble is not None
+
+    @property
+    def planning_discount(self) -> float:
+        """γ of a plan's score: the Q heads' own (their value is a γ-discounted return), else 1 (PlaNet's sum)."""
+        return self.q_discount if self.q_ensemble is not None else 1.0
+
+    def terminal_value(self, states: LatentState) -> Tensor:
+        """``[*B]``: the value planning adds after ``states``: V(s), or the heads' mean Q(s, π(s)) at the actor's
+        mean action."""
+        if self.q_ensemble is not None:
+            return self.q(states, self.policy(states)).mean(0)
+        return self.value(states)
+
     def policy(self, states: LatentState, noise: Tensor | None = None) -> Tensor:
         """The actor's action ``[*B, A]`` in [-1, 1]: tanh(μ + σ · ``noise``), or tanh(μ) without noise
         (``RSSMConfig.actor``; ValueError without the head)."""
@@ -257,13 +302,15 @@ class RSSM(nn.Module):
 
     def head_parameters(self) -> list[nn.Parameter]:
         """The value and actor heads' parameters (learned apart from the world model)."""
-        heads = [h for h in (self.value_head, self.actor_head) if h is not None]
+        heads = [h for h in (self.value_head, self.actor_head, self.q_ensemble) if h is not None]
         return [p for h in heads for p in h.parameters()]
 
     def model_parameters(self) -> list[nn.Parameter]:
-        """Every parameter but the value and actor heads' (the world model proper: its gradient norm is clipped
-        apart)."""
+        """Every parameter but the value, actor and Q heads' and the Q target's (the world model proper: its gradient
+        norm is clipped apart)."""
         skip = {id(p) for p in self.head_parameters()}
+        if self.q_target is not None:
+            skip |= {id(p) for p in self.q_target.parameters()}
         return [p for p in self.parameters() if id(p) not in skip]
 
     # ------------------------------------------------------------------ transition

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from world_model.learned.critic import polyak, random_pair_min, two_hot_loss
 from world_model.learned.rssm import RSSM, Gaussian, LatentState, kl_divergence
 
 NONFINITE_POLICIES = ("stop", "skip")
@@ -79,6 +80,19 @@ class TrainConfig:
     actor_starts: int = 128
     """Filtered states of each batch the actor imagines from, evenly spaced over its B·L (0: all of them). Its
     imagination costs ~7x a world-model update from all 512 of the ``cpu`` preset's."""
+    q_rollout: int = 3
+    """Models with Q heads (``RSSMConfig.q_heads``): prior steps rolled out from each filtered start under the data's
+    actions; the Q heads and the actor learn on all of them (TD-MPC2's horizon of 3)."""
+    q_rho: float = 0.5
+    """Weight ρ^j of the j-th rolled-out state in the Q and actor losses (TD-MPC2's 0.5)."""
+    q_tau: float = 0.01
+    """Polyak rate of the Q target (TD-MPC2's 0.01 per update)."""
+    q_starts: int = 128
+    """Filtered states of each batch the Q rollouts start from, evenly spaced (0: every state with q_rollout steps
+    after it)."""
+    value_updates: int = 1
+    """Q and actor updates per model update (models with Q heads): those after the first reuse the batch's filtered
+    states with fresh noise, at a fraction of a model update's cost."""
     openloop_horizon: int = 12
     """Steps rewards are predicted open loop in validation (PlaNet's planning horizon)."""
     on_nonfinite: str = "stop"
@@ -131,6 +145,14 @@ def elbo(
     error, summed over observation dims, constants dropped); the KL is summed over the stochastic
     dims and clamped from below at ``free_nats`` per element or after averaging (``free_nats_mode``).
     """
+    loss, parts, _ = elbo_and_states(model, obs, action, reward, config, generator, sample)
+    return loss, parts
+
+
+def elbo_and_states(model: RSSM, obs: Tensor, action: Tensor, reward: Tensor, config: TrainConfig,
+                    generator: torch.Generator | None = None, sample: bool = True,
+                    ) -> tuple[Tensor, dict[str, Tensor], LatentState]:  # fmt: skip
+    """``elbo`` and the detached filtered states ``[B, L]`` it observed (what further Q updates reuse)."""
     x = model.preprocess(obs, generator, dequantize=sample)
     out = model.observe(model.encoder(x), action, embedded=True, sample=sample, generator=generator)
     recon = model.decoder(out.states.features())
@@ -139,7 +161,11 @@ def elbo(
     kl = kl_divergence(out.posterior, out.prior).mean()
     loss = obs_nll + config.reward_scale * reward_nll + config.kl_scale * kl_term(out.posterior, out.prior, config)
     parts = {"loss": loss, "obs_nll": obs_nll, "reward_nll": reward_nll, "kl": kl}  # "loss": the world model's
-    if model.actor_head is not None:  # the actor's term is applied apart (train_step)
+    states = out.states.detach()
+    if model.q_ensemble is not None:
+        parts["value_loss"], parts["actor_loss"] = q_losses(model, states, action, reward, config, generator)
+        loss = loss + config.value_scale * parts["value_loss"]
+    elif model.actor_head is not None:  # the actor's term is applied apart (train_step)
         if config.actor_value not in ACTOR_VALUES:
             raise ValueError(f"actor_value must be one of {ACTOR_VALUES}, got {config.actor_value!r}")
         data_value = config.actor_value == "data"
@@ -150,7 +176,57 @@ def elbo(
     elif model.value_head is not None:  # minimized with the rest, reported apart (its scale is the return's)
         parts["value_loss"] = value_loss(model, out.states.detach(), reward, config)
         loss = loss + config.value_scale * parts["value_loss"]
-    return loss, parts
+    return loss, parts, states
+
+
+def q_losses(model: RSSM, states: LatentState, action: Tensor, reward: Tensor, config: TrainConfig,
+             generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:  # fmt: skip
+    """TD-MPC2's Q and actor losses (``critic``) from the detached filtered states ``[B, L]`` of a batch.
+
+    From ``q_starts`` starts s_t (t <= L − 1 − k, k = ``q_rollout``) the prior rolls out ŝ_{t+j} under the data's
+    actions a_{t+j+1}, j < k, with sampled stochastic parts and no gradient. Each head's Q(ŝ_{t+j}, a_{t+j+1}) is
+    regressed (two-hot cross-entropy) to r_{t+j+1} + γ · min of a random target pair at (s_{t+1+j}, π(s_{t+1+j})),
+    the filtered next state and the actor's sampled action there; step j weighs ρ^j. The actor loss is minus the
+    heads' mean Q at its sampled action on every ŝ, over the batch's mean |Q|, minus its entropy bonus. Only the
+    Q heads may take the first loss's gradient and only the actor the second's (``train_step``)."""
+    assert model.q_ensemble is not None and model.actor_head is not None, "needs the Q heads and the actor head"
+    B, L = action.shape[:2]
+    k = config.q_rollout
+    if not 1 <= k < L:
+        raise ValueError(f"q_rollout must be in [1, {L - 1}] for sequences of length {L}, got {k}")
+    total = B * (L - k)
+    flat = torch.arange(total, device=action.device)
+    if 0 < config.q_starts < total:
+        flat = torch.linspace(0, total - 1, config.q_starts, device=action.device).round().long()
+    b, t = flat // (L - k), flat % (L - k)
+    N, A, S = flat.shape[0], model.action_dim, model.stoch_size
+    state_noise = torch.randn((k, N, S), generator=generator, device=action.device)
+    action_noise = torch.randn((k, N, A), generator=generator, device=action.device)
+    state = LatentState(states.deter[b, t], states.stoch[b, t])
+    rolled, q_loss, weights = [], 0.0, []
+    for j in range(k):
+        taken = action[b, t + j + 1]
+        with torch.no_grad():
+            following = LatentState(states.deter[b, t + j + 1], states.stoch[b, t + j + 1])
+            bootstrap = random_pair_min(model.q(following, model.policy(following, action_noise[j]), target=True),
+                                        generator)  # fmt: skip
+            target = reward[b, t + j + 1] + model.q_discount * bootstrap
+        logits = model.q_ensemble.logits(state.features(), taken)  # [K, N, bins]
+        q_loss = q_loss + config.q_rho**j * two_hot_loss(logits, target.expand(logits.shape[:-1])).mean(-1).sum(0)
+        rolled.append(state)
+        weights.append(torch.full((N,), config.q_rho**j, device=action.device))
+        if j + 1 < k:
+            with torch.no_grad():
+                state = model.prior_step(state, taken, state_noise[j])
+    q_loss = q_loss / k
+    starts = LatentState(torch.cat([s.deter for s in rolled]), torch.cat([s.stoch for s in rolled]))
+    gauss = model.policy_gaussian(starts)
+    noise = torch.randn(gauss.mean.shape, generator=generator, device=action.device)
+    q = model.q(starts, torch.tanh(gauss.mean + gauss.std * noise)).mean(0)  # [k N]
+    scale = q.detach().abs().mean().clamp_min(1.0)
+    w = torch.cat(weights)
+    actor_loss = -(w * q).mean() / scale - config.actor_entropy * gauss.std.log().sum(-1).mean()
+    return q_loss, actor_loss
 
 
 def actor_critic_losses(model: RSSM, starts: LatentState, config: TrainConfig, generator: torch.Generator | None = None,
@@ -269,7 +345,7 @@ def make_adam(model: RSSM, config: TrainConfig) -> torch.optim.Adam:
     if model.actor_head is None:
         return torch.optim.Adam(model.parameters(), lr=config.lr, eps=config.eps)
     actor = {id(p) for p in model.actor_head.parameters()}
-    rest = [p for p in model.parameters() if id(p) not in actor]
+    rest = [p for p in model.parameters() if p.requires_grad and id(p) not in actor]  # not the Q target
     return torch.optim.Adam([{"params": rest}, {"params": list(model.actor_head.parameters()), "lr": config.actor_lr}],
                             lr=config.lr, eps=config.eps)  # fmt: skip
 
@@ -287,7 +363,24 @@ def train_step(
     """
     model.train()
     obs, action, reward = batch_tensors(model, batch)
-    loss, parts = elbo(model, obs, action, reward, config, generator)
+    loss, parts, states = elbo_and_states(model, obs, action, reward, config, generator)
+    values, finite = _apply(model, optimizer, loss, parts, config, model.model_parameters())
+    if model.q_ensemble is None:
+        return values, finite
+    if finite:
+        polyak(model.q_target, model.q_ensemble, config.q_tau)
+    for _ in range(config.value_updates - 1):  # value-only updates: the heads alone, on the same states
+        q_loss, actor_loss = q_losses(model, states, action, reward, config, generator)
+        _, ok = _apply(model, optimizer, config.value_scale * q_loss, {"actor_loss": actor_loss}, config, [])
+        if ok:
+            polyak(model.q_target, model.q_ensemble, config.q_tau)
+    return values, finite
+
+
+def _apply(model: RSSM, optimizer: torch.optim.Optimizer, loss: Tensor, parts: dict[str, Tensor], config: TrainConfig,
+           clipped: list[torch.nn.Parameter]) -> tuple[dict[str, float], bool]:  # fmt: skip
+    """Backpropagate ``loss`` (and ``parts["actor_loss"]`` into the actor head alone), clip, and step when every
+    part and gradient norm is finite; the parts as floats with ``grad_norm`` (of ``clipped``)."""
     optimizer.zero_grad(set_to_none=True)
     actor_grads = None
     if model.actor_head is not None:  # the actor's loss reads the world model and the value: only the actor takes it
@@ -297,8 +390,8 @@ def train_step(
         for param, grad in zip(model.actor_head.parameters(), actor_grads, strict=True):
             param.grad = grad
     # The heads' gradients are clipped on their own, so that they never scale the world model's.
-    norm = torch.nn.utils.clip_grad_norm_(model.model_parameters(), config.grad_clip)
-    for head in (model.value_head, model.actor_head):
+    norm = torch.nn.utils.clip_grad_norm_(clipped, config.grad_clip) if clipped else loss.detach() * 0
+    for head in (model.value_head, model.actor_head, model.q_ensemble):
         if head is not None:
             torch.nn.utils.clip_grad_norm_(head.parameters(), config.grad_clip)
     names = [*parts, "grad_norm"]
