@@ -195,7 +195,8 @@ class MPC:
         return squeeze(action)
 
     def _prior_row(self) -> Tensor | None:
-        """This decision's prior plan ``[H, A]`` (or plans ``[P, H, A]``), clipped, with the optimizer's start moved there (or None)."""
+        """This decision's prior plan ``[H, A]`` (or plans ``[P, H, A]``), clipped, with the optimizer's start moved
+        there (or None)."""
         if self.prior is None:
             return None
         prior = self.prior()

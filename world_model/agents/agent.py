@@ -48,7 +48,8 @@ class LatentAgent:
         self.actor = bool(actor) and model.actor_head is not None
         every = model.q_ensemble is not None
         if policy_samples is None:
-            policy_samples = max(1, round(int(mpc.optimizers[0].options.get("population", 1)) * 24 / 512)) if every else 1
+            population = int(mpc.optimizers[0].options.get("population", 1))
+            policy_samples = max(1, round(population * 24 / 512)) if every else 1
         if policy_samples < 1:
             raise ValueError(f"policy_samples must be >= 1, got {policy_samples}")
         self.policy_samples = int(policy_samples)
