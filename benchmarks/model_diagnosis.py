@@ -57,7 +57,8 @@ def run(model_dir: Path, episodes: int, preset: str | None, particles: int, tail
                          seed=seed, **p.options)  # fmt: skip
     agent = LatentAgent(model, MPC(opt, warm_start=p.warm_start, seed=seed), seed=seed)
     train = payload.get("train_config") or {}
-    discount = float(train.get("value_discount", TrainConfig.value_discount))
+    discount = model.q_discount if model.q_ensemble is not None else float(train.get("value_discount",
+                                                                                       TrainConfig.value_discount))
     rows = []
     for e in range(episodes):
         started = time.perf_counter()
@@ -76,7 +77,7 @@ def run(model_dir: Path, episodes: int, preset: str | None, particles: int, tail
         row["open_loop_mean_path"] = diagnosis.open_loop_summary(*diagnosis.open_loop_sums(model, ep, p.horizon))
         row["open_loop_sampled"] = diagnosis.open_loop_summary(
             *diagnosis.open_loop_sums(model, ep, p.horizon, particles=particles, seed=seed + e))
-        if model.value_head is not None:
+        if model.has_terminal_value:
             row["value"] = diagnosis.value_calibration(model, ep, discount, tail)
         rows.append(row)
         print(f"episode {e}: return {row['return']:.1f}, open-loop bias {row['open_loop_sampled']['bias']:.2f} "
@@ -94,11 +95,12 @@ def run(model_dir: Path, episodes: int, preset: str | None, particles: int, tail
 
     keys = [("return",)] + [(part, k) for part in ("open_loop_mean_path", "open_loop_sampled")
                             for k in ("bias", "corr", "rmse", "true_mean", "predicted_mean")]  # fmt: skip
-    if model.value_head is not None:
+    if model.has_terminal_value:
         keys += [("value", k) for k in ("corr", "value_mean", "return_mean", "value_std", "return_std")]
     return {
         "task": spec.task, "model": str(model_dir), "preset": preset, "horizon": p.horizon, "particles": particles,
-        "value_head": model.value_head is not None, "value_discount": discount, "tail": tail, "seed": seed,
+        "value_head": model.has_terminal_value, "q_heads": model.q_ensemble is not None, "value_discount": discount,
+        "tail": tail, "seed": seed,
         "episodes": rows, "mean": {".".join(k): mean(k) for k in keys},
         "command": "python " + " ".join(sys.argv),
     }  # fmt: skip

@@ -196,9 +196,9 @@ def model_heads(args: argparse.Namespace, model: Any) -> dict[str, bool]:
     ``--policy-prior`` with its actor planning as the prior); the settings in force for the heads it has."""
     if model is None:
         return {}
-    if model.value_head is None and args.value is not None:
-        raise UsageError(f"--value {args.value}: the model in {args.model} has no value head "
-                         "(trained without --value on)")
+    if not model.has_terminal_value and args.value is not None:
+        raise UsageError(f"--value {args.value}: the model in {args.model} has no value head nor Q heads "
+                         "(trained without --value on or --q-heads)")
     if model.actor_head is None and args.actor is not None:
         raise UsageError(f"--actor {args.actor}: the model in {args.model} has no actor head "
                          "(trained without --actor on)")
@@ -206,7 +206,7 @@ def model_heads(args: argparse.Namespace, model: Any) -> dict[str, bool]:
         raise UsageError(f"--policy-prior {args.policy_prior}: the model's actor plans as the prior already; "
                          "add --actor off to use this policy instead")
     heads = {}
-    if model.value_head is not None:
+    if model.has_terminal_value:
         heads["value"] = args.value != "off"
     if model.actor_head is not None:
         heads["actor"] = args.actor != "off"
