@@ -9,13 +9,19 @@ multiply-add: the elementwise work is left out, so the fraction is a lower bound
 next to a slice of the FMA peak (``kernels.c``'s ``fma_peak`` at the kernels' vector width) and next to a slice
 of torch's sgemm, in ABBA order, as ``bench_planner.py`` pairs the planner: the medians of the per-pair ratios
 are ``fraction_of_fma_peak`` and ``fraction_of_sgemm_peak``. One torch thread unless ``--threads``.
+
+With ``--q-heads K`` (and ``--value-updates N``) the update is a model's with TD-MPC2's critic (issue 35), and it is
+also timed against the preset's own update, paired the same way: ``versus_preset.time_ratio`` is the median of the
+per-pair ratios of their times, ``versus_preset.flops_ratio`` the ratio of their counted FLOPs.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import platform
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from world_model import cli as _cli  # first: sets MUJOCO_GL before mujoco is imported
@@ -29,7 +35,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pairs", type=_cli.positive_int, default=30, help="timed updates, each paired (default 30)")
     p.add_argument("--threads", type=_cli.positive_int, default=1, help="torch threads (default 1)")
     p.add_argument("--seed", type=_cli.nonnegative_int, default=0)
+    p.add_argument("--q-heads", type=_cli.q_heads, default=0, metavar="K",
+                   help="time a model with K Q heads and the actor (train_agent's --q-heads) against the preset's")
+    p.add_argument("--value-updates", type=_cli.positive_int, default=1, help="with --q-heads: head updates per update")
     args = p.parse_args(argv)
+    if args.value_updates != 1 and not args.q_heads:
+        raise _cli.UsageError(f"--value-updates {args.value_updates} needs --q-heads")
     _cli.check_out(args.json.parent, "--json", args.json)
 
     import torch
@@ -51,22 +62,39 @@ def main(argv: list[str] | None = None) -> int:
     preset = PRESETS[args.preset]
     spec = store.meta.spec
     observations = [store.load(i)["obs"] for i in store.indices()] if spec.obs_kind == "proprio" else []
-    run = new_run(preset.model, preset.train, spec, args.seed, torch.device("cpu"), observations)
+    model_config, train_config = preset.model, preset.train
+    if args.q_heads:
+        model_config = dataclasses.replace(model_config, q_heads=args.q_heads, actor=True, value=False)
+        train_config = dataclasses.replace(train_config, value_updates=args.value_updates)
+    run = new_run(model_config, train_config, spec, args.seed, torch.device("cpu"), observations)
     try:
         sampler = SequenceSampler(store, preset.train.batch, preset.train.length, seed=args.seed)
     except ValueError as e:
         raise _cli.UsageError(f"--data {args.data}: {e}") from None
 
-    def update() -> None:
-        train_step(run.model, run.optimizer, sampler.sample(), run.config, run.generator)
+    def updater(r: object) -> Callable[[], None]:
+        return lambda: train_step(r.model, r.optimizer, sampler.sample(), r.config, r.generator)  # type: ignore[attr-defined]
 
-    for _ in range(3):  # warm-up: Adam's state, the allocator
-        update()
-    counter = FlopCounterMode(display=False)
-    with counter:
-        update()
-    flops = int(counter.get_total_flops())
-    by_op = {str(k): int(v) for k, v in counter.get_flop_counts().get("Global", {}).items()}
+    def counted(fn: Callable[[], None]) -> tuple[int, dict[str, int]]:
+        for _ in range(3):  # warm-up: Adam's state, the allocator
+            fn()
+        counter = FlopCounterMode(display=False)
+        with counter:
+            fn()
+        ops = counter.get_flop_counts().get("Global", {})
+        return int(counter.get_total_flops()), {str(k): int(v) for k, v in ops.items()}
+
+    update = updater(run)
+    flops, by_op = counted(update)
+    versus = None
+    if args.q_heads:
+        plain = new_run(preset.model, preset.train, spec, args.seed, torch.device("cpu"), observations)
+        plain_update = updater(plain)
+        plain_flops, _ = counted(plain_update)
+        clock0 = "cpu" if args.threads == 1 else "wall"
+        ratios = [a.get(clock0) / b.get(clock0) for a, b in pb.paired(update, plain_update, args.pairs)]
+        versus = {"preset_flops_per_update": plain_flops, "flops_ratio": flops / plain_flops,
+                  "time_ratio": pb.spread(ratios)["median"], "time_ratio_spread": pb.spread(ratios)}  # fmt: skip
     fma = pb.fma_slice(seconds=0.1, threads=args.threads)
     if fma is None:
         raise _cli.RunError(f"the C kernels are not available here ({ckernels.why_not()}); the FMA peak needs them")
@@ -78,7 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     to_sgemm = [flops / a.get(clock) / (sgemm.flops / b.get(clock)) for a, b in sgemm_pairs]
     seconds = sorted(a.get(clock) for a, _ in fma_pairs + sgemm_pairs)
     result = {
-        "preset": args.preset, "batch": preset.train.batch, "length": preset.train.length, "task": spec.task,
+        "preset": args.preset, "q_heads": args.q_heads, "value_updates": args.value_updates,
+        "versus_preset": versus, "batch": preset.train.batch, "length": preset.train.length, "task": spec.task,
         "flops_per_update": flops, "flops_by_op": by_op,
         "update_s_median": seconds[len(seconds) // 2], "updates_per_s": 1 / seconds[len(seconds) // 2],
         "update_gflops_median": flops / seconds[len(seconds) // 2] / 1e9,
@@ -97,6 +126,9 @@ def main(argv: list[str] | None = None) -> int:
                                 + " ".join(sys.argv[1:] if argv is None else argv)},
     }  # fmt: skip
     _cli.atomic_write_json(args.json, result)
+    if versus is not None:
+        print(f"with {args.q_heads} Q heads and {args.value_updates} value update(s): {versus['time_ratio']:.3f}x the "
+              f"preset's update time, {versus['flops_ratio']:.3f}x its FLOPs")
     print(f"{spec.task} {args.preset}: {flops / 1e9:.3f} GFLOP per update, {result['updates_per_s']:.1f} updates/s, "
           f"{result['update_gflops_median']:.1f} GFLOP/s = {result['fraction_of_fma_peak']:.3f} of the FMA peak "
           f"({result['fma_peak_gflops_median']:.1f}), {result['fraction_of_sgemm_peak']:.3f} of sgemm's "

@@ -1,9 +1,13 @@
-"""data — dm-control tasks by name, the episode store and the sequence sampler.
+"""data — dm-control and Gymnasium tasks by name, the episode store and the sequence sampler.
 
 ``make_env("cartpole-swingup")`` with PlaNet's per-task action repeat, proprio vectors or 64×64
-pixels; ``TaskSpec``, the task and observation spec datasets and checkpoints share; one compressed
-``.npz`` per finished episode plus ``meta.json``; ``atomic``, the one atomic file writer; a seeded
-sampler of fixed-length chunks ``[B, L, ...]``. Imports nothing of this project's.
+pixels; ``make_env("gym:Hopper-v5")`` (or ``gym:MODULE:ENV_ID``) a Gymnasium env behind the same
+interface (``data.gym_envs``, the optional ``gym`` extra); after each step an env's ``terminated``
+(the task ended the episode) and ``truncated`` (the step cap) say why an episode ended. ``TaskSpec``,
+the task and observation spec datasets and checkpoints share; one compressed ``.npz`` per finished
+episode (with its ``terminated`` flag, format version 2) plus ``meta.json``; ``atomic``, the one
+atomic file writer; a seeded sampler of fixed-length chunks ``[B, L, ...]``, short episodes padded
+(``mask``, ``terminal``). Imports nothing of this project's.
 """
 
 from __future__ import annotations

@@ -1,8 +1,10 @@
 """Recording episodes in the store's layout (see ``data.store``), and the uniform-random policy.
 
-``run_episode(env, act)`` plays one episode and returns ``{obs|pixels, action, reward}`` with
-T + 1 rows: row 0 is the reset observation with a zero action and reward, row t the action taken
-after observation t-1 (as executed, i.e. clipped to the bounds), its reward and observation t.
+``run_episode(env, act)`` plays one episode and returns ``{obs|pixels, action, reward, terminated}``
+with T + 1 rows: row 0 is the reset observation with a zero action and reward, row t the action taken
+after observation t-1 (as executed, i.e. clipped to the bounds), its reward and observation t;
+``terminated`` (0-d bool) says the env itself ended the episode (its ``terminated`` after the last
+step), not the step cap.
 """
 
 from __future__ import annotations
@@ -41,7 +43,8 @@ def run_episode(env: Any, act: Policy, seed: int | None = None) -> dict[str, np.
     """Play one episode of ``env`` with ``act(obs) -> action``; ``seed`` reseeds the initial state.
 
     Returns ``obs`` [T+1, D] float32 (or ``pixels`` [T+1, H, W, 3] uint8), ``action`` [T+1, A]
-    float32 and ``reward`` [T+1] float32.
+    float32, ``reward`` [T+1] float32 and ``terminated``, a 0-d bool array: the env's ``terminated``
+    after the last step (False for an env without the attribute).
     """
     obs = env.reset(seed=seed)
     low = np.asarray(env.action_low, dtype=np.float32)
@@ -66,4 +69,5 @@ def run_episode(env: Any, act: Policy, seed: int | None = None) -> dict[str, np.
         key: np.stack(observations).astype(obs_dtype, copy=False),
         "action": np.stack(actions),
         "reward": np.asarray(rewards, dtype=np.float32),
+        "terminated": np.array(bool(getattr(env, "terminated", False))),
     }

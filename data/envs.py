@@ -15,6 +15,12 @@
 * Seeded: ``make_env(name, seed=s)`` seeds the task's initial-state randomness, so the same seed
   and the same actions give identical episodes; ``reset(seed=k)`` reseeds it for one episode.
 * Actions must have ``action_shape`` and be finite; they are clipped to the bounds.
+* After each ``step`` the env says why an episode ended: ``terminated`` when the task itself ended
+  it (``ts.last()`` with discount 0, e.g. ``lqr``), ``truncated`` when our step cap (or a task's
+  end with a nonzero discount) did; both False before the end.
+
+Gymnasium tasks are ``gym:ENV_ID`` or ``gym:MODULE:ENV_ID`` (``data.gym_envs.GymEnv``, the same
+interface; action repeat 1); ``make_env``, ``resolve_task`` and ``default_action_repeat`` accept them.
 
 dm_control is imported lazily (importing this module is cheap), and with ``MUJOCO_GL=egl`` unless
 the caller chose a backend: without it dm-control picks GLFW, which needs an X display.
@@ -25,9 +31,12 @@ from __future__ import annotations
 import difflib
 import os
 from functools import cache
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from data.gym_envs import GymEnv
 
 # PlaNet's per-domain action repeats; every other domain uses DEFAULT_ACTION_REPEAT.
 ACTION_REPEAT: dict[str, int] = {
@@ -45,10 +54,13 @@ ALIASES: dict[str, str] = {"cup": "ball_in_cup"}
 DEFAULT_EPISODE_STEPS = 1000
 # Dreamer/PlaNet render quadruped from camera 2 (camera 0 loses the body); every other domain from 0.
 DEFAULT_CAMERA: dict[str, int] = {"quadruped": 2}
+GYM_PREFIX = "gym:"
+GYM_ACTION_REPEAT = 1  # a Gymnasium env's frame skip is already inside its step
 
 
 class UnknownTaskError(ValueError):
-    """A task name that is not in the dm-control suite; the message lists the closest names."""
+    """A task name that is not in the dm-control suite (or not a registered Gymnasium id); the message
+    lists the closest names."""
 
 
 class RenderError(RuntimeError):
@@ -89,7 +101,17 @@ def task_names() -> list[str]:
 
 
 def resolve_task(name: str) -> tuple[str, str]:
-    """``"cup-catch"`` -> ``("ball_in_cup", "catch")``; UnknownTaskError lists the closest names."""
+    """``"cup-catch"`` -> ``("ball_in_cup", "catch")``; UnknownTaskError lists the closest names.
+
+    A Gymnasium name is checked (its module imported, its id looked up, its env built once to check its
+    spaces: a ValueError for one ``GymEnv`` refuses) and gives ``("gym", REST)``:
+    ``"gym:Hopper-v5"`` -> ``("gym", "Hopper-v5")``, ``"gym:mod:Toy-v0"`` -> ``("gym", "mod:Toy-v0")``.
+    """
+    if str(name).startswith(GYM_PREFIX):
+        from data.gym_envs import check
+
+        check(str(name))  # the id, its module and its spaces, so a script refuses it before any work
+        return "gym", str(name)[len(GYM_PREFIX) :]
     domain, sep, task = str(name).partition("-")
     domain = ALIASES.get(domain, domain)
     canonical = f"{domain}-{task}"
@@ -109,7 +131,10 @@ def resolve_task(name: str) -> tuple[str, str]:
 
 
 def default_action_repeat(name: str) -> int:
-    """PlaNet's action repeat for a task name (``DEFAULT_ACTION_REPEAT`` for unlisted domains)."""
+    """PlaNet's action repeat for a task name (``DEFAULT_ACTION_REPEAT`` for unlisted domains; 1 for Gymnasium)."""
+    if str(name).startswith(GYM_PREFIX):
+        resolve_task(name)
+        return GYM_ACTION_REPEAT
     return ACTION_REPEAT.get(resolve_task(name)[0], DEFAULT_ACTION_REPEAT)
 
 
@@ -161,6 +186,8 @@ class Env:
             spec_obs = self._env.observation_spec()
             self.obs_shape = (sum(int(np.prod(s.shape)) for s in spec_obs.values()),)
         self._steps: int | None = None  # env steps taken this episode; None before reset / after done
+        self.terminated = False  # the last step ended the episode by the task's own termination
+        self.truncated = False  # the last step ended it at the step cap
 
     @property
     def physics(self) -> Any:
@@ -172,12 +199,17 @@ class Env:
         """The underlying dm_control ``Environment``."""
         return self._env
 
+    def control_timestep(self) -> float:
+        """Seconds of simulated time per env step (the dm-control environment's own)."""
+        return float(self._env.control_timestep())
+
     def reset(self, seed: int | None = None) -> np.ndarray:
         """Start an episode and return its first observation; ``seed`` reseeds the initial state."""
         if seed is not None:
             self._env.task.random.seed(int(seed))  # the task's RandomState draws the initial state
         ts = self._env.reset()
         self._steps = 0
+        self.terminated = self.truncated = False
         return self._observe(ts)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool]:
@@ -200,6 +232,8 @@ class Env:
                 last = True
                 break
         done = last or self._steps >= self.episode_steps
+        self.terminated = last and ts.discount is not None and float(ts.discount) == 0.0
+        self.truncated = done and not self.terminated
         obs = self._observe(ts)
         if done:
             self._steps = None
@@ -240,16 +274,31 @@ def make_env(
     episode_steps: int | None = None,
     size: int = 64,
     camera: int | None = None,
-) -> Env:
+) -> Env | GymEnv:
     """Build task ``name`` (``domain-task``) with PlaNet's action repeat unless ``action_repeat`` is given.
 
     ``episode_steps`` counts env steps (default 1000) and must be a positive multiple of the repeat.
     ``pixels=True`` observes ``[size, size, 3]`` uint8 frames from ``camera`` (default: 0, quadruped 2).
+
+    ``gym:ENV_ID`` / ``gym:MODULE:ENV_ID`` builds a ``data.gym_envs.GymEnv``: action repeat 1 unless given,
+    ``episode_steps`` by default the id's ``max_episode_steps`` (else 1000), proprio only.
     """
-    domain, task = resolve_task(name)
-    repeat = ACTION_REPEAT.get(domain, DEFAULT_ACTION_REPEAT) if action_repeat is None else action_repeat
-    repeat = _check_positive_int("action_repeat", repeat)
-    steps = _check_positive_int("episode_steps", DEFAULT_EPISODE_STEPS if episode_steps is None else episode_steps)
+    gym = str(name).startswith(GYM_PREFIX)
+    if gym:
+        from data import gym_envs
+
+        gym_envs.resolve(str(name))
+        if pixels:
+            raise ValueError(f"task {name!r}: Gymnasium tasks are proprio only; pixels are not supported")
+        if camera is not None:
+            raise ValueError(f"task {name!r}: a camera cannot be chosen for a Gymnasium env, got camera={camera!r}")
+        domain = task = ""
+        default_repeat, default_steps = GYM_ACTION_REPEAT, gym_envs.default_episode_steps(str(name))
+    else:
+        domain, task = resolve_task(name)
+        default_repeat, default_steps = ACTION_REPEAT.get(domain, DEFAULT_ACTION_REPEAT), DEFAULT_EPISODE_STEPS
+    repeat = _check_positive_int("action_repeat", default_repeat if action_repeat is None else action_repeat)
+    steps = _check_positive_int("episode_steps", default_steps if episode_steps is None else episode_steps)
     if steps % repeat:
         lo, hi = steps // repeat * repeat, (steps // repeat + 1) * repeat
         options = f"{lo} or {hi}" if lo else f"{hi}"
@@ -257,6 +306,8 @@ def make_env(
     size = _check_positive_int("size", size)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    if gym:
+        return gym_envs.GymEnv(str(name), seed=int(seed), action_repeat=repeat, episode_steps=steps, size=size)
     return Env(
         domain, task, seed=int(seed), action_repeat=repeat, pixels=pixels, episode_steps=steps, size=size, camera=camera
     )

@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""Dataset layout version: 2 added each episode's ``terminated`` flag (see ``data.store``); 1 still loads."""
 OBS_KINDS = {"proprio": "obs", "pixels": "pixels"}
 
 
@@ -23,7 +24,8 @@ class TaskSpec:
     """A task as the agent sees it: what every episode of a dataset and every model trained on it share."""
 
     task: str
-    """Canonical ``domain-task`` name, e.g. ``cartpole-swingup``."""
+    """Canonical ``domain-task`` name, e.g. ``cartpole-swingup``, or a Gymnasium name as given, ``gym:Hopper-v5``
+    or ``gym:MODULE:ENV_ID``."""
     action_repeat: int
     """Env steps per decision; a decision's reward is summed over them."""
     obs_kind: str
@@ -103,7 +105,7 @@ class TaskSpec:
 
     @classmethod
     def from_env(cls, env: Any) -> Any:
-        """The spec of episodes recorded from a ``data.envs.Env``."""
+        """The spec of episodes recorded from a ``data.envs.Env`` (or a ``data.gym_envs.GymEnv``)."""
         return cls(
             task=env.task,
             action_repeat=int(env.action_repeat),

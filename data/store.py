@@ -6,12 +6,14 @@ Folder layout::
     DATA/episode-000000-125.npz      episode index 0 (6+ digits), T = 125 decisions
     DATA/episode-000001-125.npz      ...
 
-Each episode file holds three arrays with T + 1 rows (Dreamer's layout)::
+Each episode file holds three arrays with T + 1 rows (Dreamer's layout) and one flag::
 
-    obs     [T+1, D]         float32   proprio vector        (or, for pixel datasets:)
-    pixels  [T+1, H, W, 3]   uint8     HWC frames, 64×64 by default
-    action  [T+1, A]         float32   within the action bounds
-    reward  [T+1]            float32   summed over the action repeat
+    obs        [T+1, D]         float32   proprio vector        (or, for pixel datasets:)
+    pixels     [T+1, H, W, 3]   uint8     HWC frames, 64×64 by default
+    action     [T+1, A]         float32   within the action bounds
+    reward     [T+1]            float32   summed over the action repeat
+    terminated []               bool      the env itself ended the episode at its last row (e.g. Hopper fell);
+                                          False when it was cut short (the step cap) or ran to its end
 
     row 0:      the reset observation, with a zero action and a zero reward
     row t > 0:  action[t] was taken after seeing observation t-1, earned reward[t],
@@ -19,6 +21,12 @@ Each episode file holds three arrays with T + 1 rows (Dreamer's layout)::
 
 so ``action[1:]`` are the T decisions and ``reward[1:].sum()`` is the episode's return. T counts
 decisions; the episode covered ``T * action_repeat`` env steps.
+
+Format versions (``DatasetMeta.version``): 2 added ``terminated``. Files without it (every file of a
+version-1 dataset) read as ``terminated = False``; ``load`` always returns it, as a 0-d ``np.bool_``
+array (``bool(ep["terminated"])``). Writers accept episodes with or without it (default False) and
+always write it; a writer opening a version-1 dataset (``create_or_open``) raises its meta.json to the
+current version, since its old files are valid ones of the new layout.
 
 Writes are atomic: a hidden temp file in the same folder, fsync, then ``os.replace`` to the final
 name under an advisory lock (so concurrent writers never pick the same index), or, for ``publish``
@@ -52,6 +60,7 @@ from data.spec import DatasetMeta
 META_FILE = "meta.json"
 LOCK_FILE = ".lock"
 EPISODE_RE = re.compile(r"^episode-(\d{6,})-(\d+)\.npz$")
+TERMINATED = "terminated"  # the optional 0-d bool array (format version 2)
 # How far an action may lie outside its bounds (float32 rounding) before the file is refused.
 _BOUND_TOL = 1e-5
 
@@ -113,7 +122,15 @@ def _fail(where: object, what: str) -> DatasetError:
 def _check_layout(
     specs: Mapping[str, tuple[tuple[int, ...], np.dtype]], meta: DatasetMeta | None, where: object, steps: int | None
 ) -> str:
-    """Check array names, dtypes and shapes (``specs``: name -> (shape, dtype)); return the obs key."""
+    """Check array names, dtypes and shapes (``specs``: name -> (shape, dtype)); return the obs key.
+
+    ``terminated``, if present, must be a 0-d bool; it is left out of the row checks.
+    """
+    if TERMINATED in specs:
+        shape, dtype = specs[TERMINATED]
+        if tuple(shape) != () or dtype != np.dtype(bool):
+            raise _fail(where, f"{TERMINATED!r} must be a 0-d bool, got shape {list(shape)} {dtype}")
+        specs = {k: v for k, v in specs.items() if k != TERMINATED}
     obs_keys = [k for k in ("obs", "pixels") if k in specs]
     if len(obs_keys) != 1:
         raise _fail(where, f"needs exactly one of 'obs' or 'pixels', found arrays {sorted(specs)}")
@@ -123,7 +140,8 @@ def _check_layout(
     expected = {obs_key, "action", "reward"}
     if set(specs) != expected:
         extra, missing = sorted(set(specs) - expected), sorted(expected - set(specs))
-        raise _fail(where, f"arrays must be {sorted(expected)}; missing {missing}, unexpected {extra}")
+        also = f"(and optionally {TERMINATED!r})"
+        raise _fail(where, f"arrays must be {sorted(expected)} {also}; missing {missing}, unexpected {extra}")
     want = {"obs": (2, np.float32), "pixels": (4, np.uint8), "action": (2, np.float32), "reward": (1, np.float32)}
     for key in expected:
         shape, dtype = specs[key]
@@ -207,16 +225,23 @@ def _read_file(path: Path, meta: DatasetMeta | None, data: bool) -> dict[str, np
     except Exception as e:  # zipfile, zlib and numpy raise a zoo of errors on truncated or tampered files
         raise _fail(path, f"unreadable or corrupt episode file ({type(e).__name__}: {e})") from None
     _check_values(arrays, obs_key, meta, path)
+    arrays.setdefault(TERMINATED, np.array(False))  # a version-1 file: no termination recorded
     return arrays
 
 
 def load_episode(path: Path, meta: DatasetMeta | None = None) -> dict[str, np.ndarray]:
-    """Read and fully check one episode file (against ``meta`` when given); DatasetError names the file."""
+    """Read and fully check one episode file (against ``meta`` when given); DatasetError names the file.
+
+    The dict always holds ``terminated``, a 0-d ``np.bool_`` array (False for files written without it).
+    """
     return _read_file(Path(path), meta, data=True)
 
 
 def check_episode(episode: Mapping[str, np.ndarray], meta: DatasetMeta | None = None, where: str = "episode") -> None:
-    """Check an in-memory episode dict against the layout (and ``meta``); DatasetError says what is wrong."""
+    """Check an in-memory episode dict against the layout (and ``meta``); DatasetError says what is wrong.
+
+    ``terminated`` is optional (a bool or a 0-d bool array).
+    """
     try:
         specs = {k: (tuple(np.shape(v)), np.asarray(v).dtype) for k, v in episode.items()}
     except Exception as e:
@@ -300,7 +325,11 @@ class EpisodeStore:
         except OSError as e:
             raise _fail(root, f"cannot write to the dataset folder ({e.strerror})") from None
         store = cls.open(root)
-        diff = store.meta.differences(meta)
+        diff = store.meta.spec.differences(meta.spec)
+        if not diff and store.meta.version < meta.version:  # an older layout whose files are valid newer ones
+            with _locked(root):
+                atomic.write_bytes(root / META_FILE, (json.dumps(meta.to_json(), indent=2) + "\n").encode())
+            store = cls.open(root)
         if diff:
             raise MetaMismatchError(
                 f"{root / META_FILE}: the dataset there ({store.meta.task}, {store.meta.obs_kind}) does not match "
@@ -410,11 +439,12 @@ class EpisodeStore:
         return tmp
 
     def _arrays(self, episode: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """``episode``'s arrays, floats cast to float32, checked against the layout."""
+        """``episode``'s arrays, floats cast to float32, checked against the layout; ``terminated`` False if absent."""
         arrays = {}
         for k, v in episode.items():
             a = np.asarray(v)
             arrays[k] = a.astype(np.float32) if k != "pixels" and np.issubdtype(a.dtype, np.floating) else a
+        arrays.setdefault(TERMINATED, np.array(False))
         check_episode(arrays, self.meta, where=f"episode for {self.root}")
         return arrays
 

@@ -24,7 +24,8 @@ def search_step(opts: Sequence[Optimizer], fn: Callable[[Tensor], Tensor],
     environment, asking equal populations): ``fn`` gets them stacked, ``[E, N, *shape]``, in one call and
     returns ``[E, N]``, row ``e`` told to optimizer ``e``. ``last_rows[e]`` (``[*shape]``, e.g. a policy's
     action sequence, or P of them ``[P, *shape]``) replaces optimizer ``e``'s last candidate (its last P),
-    evaluated and told like the others (as TD-MPC2 writes its policy's samples into its candidates). Returns ``(candidates, returns)`` as evaluated.
+    evaluated and told like the others (as TD-MPC2 writes its policy's samples into its candidates). Returns
+    ``(candidates, returns)`` as evaluated.
     """
     asked = [opt.ask() for opt in opts]
     for e, row in enumerate(last_rows or ()):

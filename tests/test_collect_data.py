@@ -28,7 +28,7 @@ def collect(*args: str, env: dict[str, str] | None = None) -> subprocess.Complet
 def test_run_episode_layout() -> None:
     env = make_env("cartpole-swingup", seed=0, episode_steps=40)
     ep = run_episode(env, lambda obs: np.array([3.0], np.float32))  # out of bounds: recorded as executed
-    assert set(ep) == {"obs", "action", "reward"}
+    assert set(ep) == {"obs", "action", "reward", "terminated"}
     assert ep["obs"].shape == (6, 5) and ep["action"].shape == (6, 1) and ep["reward"].shape == (6,)
     assert ep["action"][0] == 0 and ep["reward"][0] == 0 and (ep["action"][1:] == 1.0).all()
     # row t: the action after obs t-1, its reward, and obs t — replayed step by step

@@ -171,3 +171,31 @@ def test_render_unavailable_is_a_clear_render_error() -> None:
                          timeout=HANG_S)
     assert run.returncode == 0, run.stderr
     assert "RENDER-ERROR cannot render cartpole-swingup" in run.stdout and "MUJOCO_GL" in run.stdout
+
+
+def test_terminated_and_truncated() -> None:
+    import dm_env
+
+    env = make_env("cartpole-swingup", seed=0, episode_steps=16)  # 2 decisions of 8 env steps
+    assert not env.terminated and not env.truncated
+    env.reset()
+    assert env.step(np.zeros(1))[2] is False and not env.terminated and not env.truncated
+    assert env.step(np.zeros(1))[2] is True and env.truncated and not env.terminated  # the step cap
+    assert not bool(run_episode(env, random_policy(env, 0))["terminated"])
+    real_step = env.dm_env.step
+
+    def ends(kind):  # the task ending the episode itself on its next step
+        def step(action):
+            ts = real_step(action)
+            return kind(reward=ts.reward, observation=ts.observation)
+
+        return step
+
+    for kind, terminated in ((dm_env.termination, True), (dm_env.truncation, False)):  # discount 0 vs 1
+        env.dm_env.step = ends(kind)
+        env.reset()
+        assert not env.terminated and not env.truncated
+        obs, reward, done = env.step(np.zeros(1))
+        assert done and env.terminated is terminated and env.truncated is not terminated
+        assert bool(run_episode(env, random_policy(env, 0))["terminated"]) is terminated
+    env.dm_env.step = real_step

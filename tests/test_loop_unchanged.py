@@ -9,6 +9,7 @@ the planner reads) must be identical.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import os
 import subprocess
 import sys
@@ -19,7 +20,11 @@ import torch
 from conftest import HANG_S, ROOT
 from test_determinism import episodes, same_episodes, same_tensors
 
+from world_model.learned.rssm import RSSMConfig
+from world_model.learned.training import TrainConfig
+
 BEFORE = "f617124"
+CONFIGS = {"model_config": RSSMConfig, "train_config": TrainConfig}
 # The cpu preset's model and training; a smaller planning budget than its own (the same code plans either way).
 FLAGS = ["--task", "cartpole-swingup", "--preset", "cpu", "--episode-steps", "256", "--seed-episodes", "2",
          "--updates-per-episode", "5", "--eval-every", "512", "--env-steps", "1280", "--threads", "1",
@@ -64,5 +69,12 @@ def test_the_loop_object_trains_bit_for_bit_as_the_job_before_it(tmp_path: Path)
     old_ckpt, new_ckpt = (torch.load(x / "latest.pt", weights_only=False) for x in (a, b))
     assert list(old_ckpt) == list(new_ckpt)
     for key in old_ckpt:
+        if key in CONFIGS:  # fields added since keep their defaults: the features they name are off here
+            old_cfg, new_cfg = old_ckpt[key], new_ckpt[key]
+            assert {k: new_cfg[k] for k in old_cfg} == old_cfg, f"checkpoint field {key!r} differs from {BEFORE}'s"
+            defaults = {f.name: f.default for f in dataclasses.fields(CONFIGS[key])}
+            assert {k: v for k, v in new_cfg.items() if k not in old_cfg} == {
+                k: defaults[k] for k in new_cfg if k not in old_cfg}, key  # fmt: skip
+            continue
         assert same_tensors(old_ckpt[key], new_ckpt[key]), f"checkpoint field {key!r} differs from {BEFORE}'s"
     assert old_ckpt["step"] == 15

@@ -19,10 +19,10 @@ FLAGS = ["--task", "cartpole-swingup", "--preset", "tiny", "--episode-steps", 16
          "--updates-per-episode", 8, "--eval-every", 480, "--threads", 1, "--rerun", "off"]  # fmt: skip
 
 
-def readme_example() -> str:
-    """The one Python block of README.md's "Python API" section."""
+def readme_example(title: str = "Python API") -> str:
+    """The one Python block of README.md's section ``title``."""
     text = (ROOT / "README.md").read_text()
-    section = text.split("\n## Python API\n", 1)[1].split("\n## ", 1)[0]
+    section = text.split(f"\n## {title}\n", 1)[1].split("\n## ", 1)[0]
     blocks = re.findall(r"```python\n(.*?)```", section, re.S)
     assert len(blocks) == 1, f"the section should hold one example, found {len(blocks)}"
     return blocks[0]
@@ -38,6 +38,21 @@ def test_the_readme_example_runs_as_written_from_the_repository_root(tmp_path: P
     assert [ln.split()[0] for ln in lines] == ["cem", "cmaes", "action", "trained", "tiny"], run.stdout
     assert lines[3].startswith("trained 20 updates"), run.stdout
     left = [p.name for p in tmp_path.iterdir() if not p.name.startswith("torchinductor_")]  # torch's own cache
+    assert left == [], f"the example's temporary folder was left behind: {left}"
+
+
+def test_the_own_environment_example_runs_as_written_and_its_episodes_end(tmp_path: Path) -> None:
+    code = readme_example("Your own environment")
+    run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=HANG_S,
+                         env={**os.environ, "TMPDIR": str(tmp_path)})  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    evals, counts = run.stdout.splitlines()
+    assert evals.startswith("evaluations [") and len(json.loads(evals.split(" ", 1)[1])) == 2, run.stdout
+    words = counts.split()
+    episodes, updates = int(words[1]), int(words[3])
+    # episodes end early (the point leaves [-1, 1]) and bring their share of the 30 updates
+    assert episodes > 10 and updates < 30 * (episodes - 3) and words[-1] == "True", run.stdout
+    left = [p.name for p in tmp_path.iterdir() if not p.name.startswith("torchinductor_")]
     assert left == [], f"the example's temporary folder was left behind: {left}"
 
 

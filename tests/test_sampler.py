@@ -1,7 +1,11 @@
-"""data.sampler: shapes, chunk contents, seeding, coverage and weighting, new episodes, restriction, pixels."""
+"""data.sampler: shapes, chunk contents, seeding, coverage and weighting, new episodes, restriction, pixels,
+short episodes padded (mask, terminal), and draws unchanged from the sampler before padding."""
 
 from __future__ import annotations
 
+import importlib.util
+import shutil
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +42,10 @@ def make_store(root: Path, lengths: list[int], meta: DatasetMeta = META) -> Epis
 def test_shapes_and_chunks_are_consecutive_rows_of_one_episode(tmp_path: Path) -> None:
     store = make_store(tmp_path, [10, 20])
     batch = SequenceSampler(store, batch=16, length=5, seed=0).sample()
-    assert set(batch) == {"obs", "action", "reward"}
+    assert set(batch) == {"obs", "action", "reward", "mask", "terminal"}
+    assert batch["mask"].shape == batch["terminal"].shape == (16, 5)
+    assert batch["mask"].dtype == batch["terminal"].dtype == torch.float32
+    assert (batch["mask"] == 1).all() and (batch["terminal"] == 0).all()  # long episodes, none terminated
     assert batch["obs"].shape == (16, 5, 2) and batch["obs"].dtype == torch.float32
     assert batch["action"].shape == (16, 5, 1) and batch["action"].dtype == torch.float32
     assert batch["reward"].shape == (16, 5) and batch["reward"].dtype == torch.float32
@@ -62,17 +69,17 @@ def test_same_seed_same_batches(tmp_path: Path) -> None:
     assert not torch.equal(x["obs"], z["obs"])
 
 
-def test_covers_all_episodes_weighted_by_valid_starts_and_skips_short_ones(tmp_path: Path) -> None:
-    store = make_store(tmp_path, [10, 2, 20, 4])  # with length 5, episode 1 (3 rows) is too short; ep 3 has 1 start
+def test_covers_all_episodes_weighted_by_valid_starts_short_ones_once(tmp_path: Path) -> None:
+    store = make_store(tmp_path, [10, 2, 20, 4])  # with length 5, episode 1 (3 rows) is short: 1 start; ep 3 has 1
     sampler = SequenceSampler(store, batch=100, length=5, seed=0)
     drawn = np.concatenate([sampler.sample()["obs"][:, 0, 0].numpy() for _ in range(60)]).astype(int)
     counts = np.bincount(drawn, minlength=4)
-    assert counts[1] == 0 and (counts[[0, 2, 3]] > 0).all()
-    starts = np.array([7, 0, 17, 1])  # T + 2 - L valid starts
+    assert (counts > 0).all()
+    starts = np.array([7, 1, 17, 1])  # T + 2 - L valid starts, at least 1
     np.testing.assert_allclose(counts / counts.sum(), starts / starts.sum(), atol=0.02)
-    # every start position of every eligible episode gets drawn
+    # every start position of every episode gets drawn
     firsts = {(int(o[0, 0]), int(o[0, 1])) for _ in range(30) for o in sampler.sample()["obs"].numpy()}
-    assert firsts == {(e, s) for e, n in [(0, 7), (2, 17), (3, 1)] for s in range(n)}
+    assert firsts == {(e, s) for e, n in [(0, 7), (1, 1), (2, 17), (3, 1)] for s in range(n)}
 
 
 def test_sees_episodes_appended_after_construction(tmp_path: Path) -> None:
@@ -96,8 +103,10 @@ def test_restriction_to_episode_indices(tmp_path: Path) -> None:
 
 def test_errors(tmp_path: Path) -> None:
     store = make_store(tmp_path, [3, 4])
-    with pytest.raises(ValueError, match="no episode .* has the 10 rows"):
-        SequenceSampler(store, batch=4, length=10)
+    SequenceSampler(store, batch=4, length=10).sample()  # short episodes are padded, not refused
+    empty = EpisodeStore.create_or_open(tmp_path / "empty", META)
+    with pytest.raises(ValueError, match="no episode .* has the 2 rows"):
+        SequenceSampler(empty, batch=4, length=10)
     with pytest.raises(ValueError, match="batch"):
         SequenceSampler(store, batch=0, length=2)
     with pytest.raises(ValueError, match="length"):
@@ -128,3 +137,98 @@ def test_on_real_recorded_episodes(tmp_path: Path) -> None:
     batch = SequenceSampler(store, batch=3, length=11, seed=0).sample()  # 10 decisions + reset row
     assert batch["obs"].shape == (3, 11, 5) and batch["action"].shape == (3, 11, 1)
     assert (batch["action"][:, 0] == 0).all() and (batch["reward"][:, 0] == 0).all()  # whole episodes: reset rows
+
+
+def test_short_episodes_are_padded_with_mask_and_terminal(tmp_path: Path) -> None:
+    store = EpisodeStore.create_or_open(tmp_path, META)
+    store.append({**tagged(0, 3), "terminated": True})  # 4 rows, ended by the env
+    store.append(tagged(1, 2))  # 3 rows, cut short (not terminated)
+    store.append({**tagged(2, 12), "terminated": True})  # 13 rows, ended by the env
+    sampler = SequenceSampler(store, batch=256, length=6, seed=0)
+    batch = sampler.sample()
+    obs, action, reward = (batch[k].numpy() for k in ("obs", "action", "reward"))
+    mask, terminal = batch["mask"].numpy(), batch["terminal"].numpy()
+    ep = obs[:, 0, 0].astype(int)
+    assert set(ep.tolist()) == {0, 1, 2}
+    for b in range(len(ep)):
+        if ep[b] == 2:  # long: 8 starts, unpadded; terminal only where the chunk holds row 12
+            assert (mask[b] == 1).all()
+            s = int(obs[b, 0, 1])
+            np.testing.assert_array_equal(obs[b, :, 1], np.arange(s, s + 6))
+            np.testing.assert_array_equal(terminal[b], (np.arange(s, s + 6) == 12).astype(np.float32))
+            continue
+        rows = 4 if ep[b] == 0 else 3
+        assert obs[b, 0, 1] == 0  # one start: the whole episode
+        np.testing.assert_array_equal(mask[b], (np.arange(6) < rows).astype(np.float32))
+        np.testing.assert_array_equal(obs[b, :rows, 1], np.arange(rows))
+        assert (obs[b, rows:] == obs[b, rows - 1]).all()  # the last observation held
+        assert (action[b, rows:] == 0).all() and (reward[b, rows:] == 0).all()
+        np.testing.assert_array_equal(reward[b, :rows], np.arange(rows))
+        want = np.zeros(6, np.float32)
+        if ep[b] == 0:
+            want[rows - 1] = 1.0
+        np.testing.assert_array_equal(terminal[b], want)
+    counts = np.bincount(ep, minlength=3)
+    np.testing.assert_allclose(counts / counts.sum(), np.array([1, 1, 8]) / 10, atol=0.06)
+
+
+def _old_sample(rng: np.random.Generator, store: EpisodeStore, batch: int, length: int) -> dict[str, np.ndarray]:
+    """The sampler's draw as it was before short episodes were padded (a copy of its ``sample()`` arithmetic)."""
+    entries = [e for e in store.entries() if e.steps + 1 >= length]
+    starts = np.array([e.steps + 2 - length for e in entries])
+    flat = rng.integers(0, starts.sum(), size=batch)
+    which = np.searchsorted(np.cumsum(starts), flat, side="right")
+    offset = flat - np.concatenate([[0], np.cumsum(starts)[:-1]])[which]
+    out = {k: [] for k in ("obs", "action", "reward")}
+    for b in range(batch):
+        ep = store.load(entries[which[b]].path)
+        for k in out:
+            out[k].append(ep[k][offset[b] : offset[b] + length])
+    return {k: np.stack(v) for k, v in out.items()}
+
+
+def _random_store(root: Path, lengths: list[int], seed: int) -> EpisodeStore:
+    store = EpisodeStore.create_or_open(root, META)
+    rng = np.random.default_rng(seed)
+    for t in lengths:
+        action = rng.uniform(-1, 1, size=(t + 1, 1)).astype(np.float32)
+        reward = rng.normal(size=t + 1).astype(np.float32)
+        action[0], reward[0] = 0, 0
+        store.append({"obs": rng.normal(size=(t + 1, 2)).astype(np.float32), "action": action, "reward": reward})
+    return store
+
+
+def test_long_only_datasets_draw_exactly_the_old_chunks(tmp_path: Path) -> None:
+    store = _random_store(tmp_path, [9, 30, 15, 50, 9], seed=1)  # every episode has >= L = 10 rows
+    for seed in (0, 7):
+        sampler, rng = SequenceSampler(store, batch=24, length=10, seed=seed), np.random.default_rng(seed)
+        for _ in range(4):
+            new, old = sampler.sample(), _old_sample(rng, store, 24, 10)
+            for k in old:
+                np.testing.assert_array_equal(new[k].numpy(), old[k])
+            assert (new["mask"] == 1).all() and (new["terminal"] == 0).all()
+
+
+OLD_SAMPLER_COMMIT = "8ac9d35c013a6856563cc805b02966435749e997"  # data/sampler.py before short episodes
+
+
+def test_long_only_datasets_match_the_committed_old_sampler(tmp_path: Path) -> None:
+    root = Path(__file__).resolve().parent.parent
+    if shutil.which("git") is None or not (root / ".git").exists():
+        pytest.skip("no git checkout to read the old sampler from")
+    show = subprocess.run(["git", "show", f"{OLD_SAMPLER_COMMIT}:data/sampler.py"], cwd=root, capture_output=True,
+                          text=True)  # fmt: skip
+    if show.returncode:
+        pytest.skip(f"commit {OLD_SAMPLER_COMMIT[:8]} not in this clone")
+    path = tmp_path / "old_sampler.py"
+    path.write_text(show.stdout)
+    spec = importlib.util.spec_from_file_location("data._old_sampler", path)  # in package data: `.store` resolves
+    old_mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(old_mod)
+    store = _random_store(tmp_path / "d", [11, 40, 11, 25], seed=3)
+    new, old = SequenceSampler(store, 16, 12, seed=5), old_mod.SequenceSampler(store, 16, 12, seed=5)
+    for _ in range(5):
+        a, b = new.sample(), old.sample()
+        assert set(b) == {"obs", "action", "reward"}
+        for k in b:
+            assert torch.equal(a[k], b[k])

@@ -17,6 +17,7 @@ import pytest
 from conftest import HANG_S
 
 from data import store as store_mod
+from data.spec import FORMAT_VERSION
 from data.store import DatasetError, DatasetMeta, EpisodeStore, MetaMismatchError, load_episode
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -51,7 +52,8 @@ def test_round_trip(tmp_path: Path) -> None:
     assert (again.num_episodes, again.num_steps, again.num_env_steps) == (2, 12, 96)
     for i, e in enumerate(eps):
         for got in (again.load(i), again.load(paths[i]), load_episode(paths[i])):
-            assert set(got) == set(e)
+            assert set(got) == {*e, "terminated"}  # written without it: False
+            assert got["terminated"].shape == () and got["terminated"].dtype == np.bool_ and not got["terminated"]
             for k in e:
                 np.testing.assert_array_equal(got[k], e[k])
                 assert got[k].dtype == e[k].dtype
@@ -258,3 +260,55 @@ def test_concurrent_appends_get_distinct_indices(tmp_path: Path) -> None:
         t.join()
     assert store.indices() == list(range(15))
     assert os.stat(store.paths()[0]).st_mode & 0o044  # published files are readable by others, not 0600
+
+
+def test_terminated_round_trip_and_checks(tmp_path: Path) -> None:
+    store = EpisodeStore.create_or_open(tmp_path, META)
+    for flag in (True, np.True_, np.array(True), False, np.array(False)):
+        got = store.load(store.append({**episode(3), "terminated": flag}))
+        assert got["terminated"].shape == () and got["terminated"].dtype == np.bool_
+        assert bool(got["terminated"]) == bool(flag)
+    path = store.publish({**episode(2), "terminated": True}, 10)
+    assert bool(load_episode(path)["terminated"]) and bool(load_episode(path, META)["terminated"])
+    assert bool(store.load(store.publish(episode(2), 11))["terminated"]) is False  # absent: False
+    with np.load(path) as z:
+        assert sorted(z.files) == ["action", "obs", "reward", "terminated"]
+    for bad in (1, np.array([True]), np.array(1.0), "yes"):
+        with pytest.raises(DatasetError, match="'terminated' must be a 0-d bool"):
+            store.append({**episode(3), "terminated": bad})
+    store_mod.check_episode({**episode(3), "terminated": True}, META)
+    store_mod.check_episode(episode(3), META)
+    assert store.verify() == 7
+
+
+def _write_version_1(root: Path, steps: list[int]) -> list[dict[str, np.ndarray]]:
+    """A dataset as the format-1 code wrote it: meta version 1, episode files without ``terminated``."""
+    root.mkdir()
+    (root / "meta.json").write_text(json.dumps({**META.to_json(), "version": 1}, indent=2) + "\n")
+    eps = [episode(t, seed=i) for i, t in enumerate(steps)]
+    for i, e in enumerate(eps):
+        np.savez_compressed(root / f"episode-{i:06d}-{steps[i]}.npz", **e)
+    return eps
+
+
+def test_version_1_dataset_still_loads_and_is_upgraded_by_a_writer(tmp_path: Path) -> None:
+    root = tmp_path / "v1"
+    eps = _write_version_1(root, [4, 6])
+    store = EpisodeStore.open(root)
+    assert store.meta.version == 1 and store.meta.spec == META.spec and store.verify() == 2
+    for i, e in enumerate(eps):
+        got = store.load(i)
+        assert not got["terminated"] and got["terminated"].dtype == np.bool_
+        for k in e:
+            np.testing.assert_array_equal(got[k], e[k])
+    from data.sampler import SequenceSampler
+
+    batch = SequenceSampler(store, batch=4, length=3, seed=0).sample()
+    assert (batch["terminal"] == 0).all() and (batch["mask"] == 1).all()
+    # a writer (create_or_open with today's meta) carries on, raising meta.json to the current version
+    writer = EpisodeStore.create_or_open(root, META)
+    assert writer.meta == META and json.loads((root / "meta.json").read_text())["version"] == FORMAT_VERSION
+    writer.append({**episode(2), "terminated": True})
+    again = EpisodeStore.open(root)
+    assert [bool(again.load(i)["terminated"]) for i in again.indices()] == [False, False, True]
+    assert FORMAT_VERSION == 2

@@ -467,14 +467,15 @@ def build_env(task: str, **kwargs: Any) -> Any:
 @contextlib.contextmanager
 def env_errors() -> Iterator[None]:
     """Map ``data.envs`` errors as the scripts report them: an unknown task or a bad option is a usage
-    error (exit 2), no renderer a run error (exit 1)."""
+    error (exit 2), no renderer or no Gymnasium (the gym extra) a run error (exit 1)."""
     from data.envs import RenderError, UnknownTaskError
+    from data.gym_envs import MissingExtraError
 
     try:
         yield
     except UnknownTaskError as e:
         raise UsageError(f"--task: {e}") from None
-    except RenderError as e:
+    except (RenderError, MissingExtraError) as e:
         raise RunError(str(e)) from None
     except ValueError as e:
         raise UsageError(str(e)) from None
@@ -509,7 +510,7 @@ def load_planning_model(model: str, device: str = "cpu") -> tuple[Any, Any, dict
         raise checkpoint_error(e, model) from None
 
 
-def planning_env(task: str | None, spec: Any, model: str, *, seed: int, episode_steps: int,
+def planning_env(task: str | None, spec: Any, model: str, *, seed: int, episode_steps: int | None,
                  action_repeat: int | None = None) -> Any:  # fmt: skip
     """The real environment of ``task`` (None: the trained model's). With a model's ``spec`` (None for sim) it has
     the model's action repeat and observation kind, and one whose task or observations differ from what the model

@@ -8,7 +8,8 @@ real physics) and plans with ``planner.MPC`` every call. The environment is duck
 * ``LatentAgent``: filters the belief with each real observation and the action that led to it,
   then plans through the RSSM (``LatentEvaluator``).
 * ``SimulatorAgent``: captures the environment's true physics state and plans through MuJoCo
-  itself (``SimulatorEvaluator``) — PlaNet's "CEM + true simulator" row.
+  itself (``SimulatorEvaluator``; a Gymnasium task's through ``gym_simulator_for``) — PlaNet's "CEM + true
+  simulator" row.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from planner.mpc import MPC
 from planner.search import Callback
 from world_model.learned.evaluators import LatentEvaluator
 from world_model.learned.rssm import RSSM, LatentState
+from world_model.sim.gym_simulator import gym_simulator_for
 from world_model.sim.simulator import SimulatorEvaluator
 
 
@@ -111,7 +113,8 @@ class SimulatorAgent:
 
     Args:
         env: anything with ``physics`` (the live dm-control physics) and ``dm_env`` (its
-            ``control.Environment``), e.g. ``data.envs.Env``.
+            ``control.Environment``), e.g. ``data.envs.Env``; or with ``gym_env`` (a Gymnasium env,
+            ``data.gym_envs.GymEnv``).
         mpc: the controller, one environment, optimizers of shape ``(H, A)``.
         action_repeat: control steps each decision's action is held for.
         nthread: rollout threads.
@@ -119,7 +122,12 @@ class SimulatorAgent:
 
     def __init__(self, env: Any, mpc: MPC, action_repeat: int, nthread: int = 2) -> None:
         self.env, self.mpc = env, mpc
-        self.evaluator = SimulatorEvaluator.from_env(env.dm_env, mpc.shape[0], action_repeat, nthread=nthread)
+        self.gym_env = getattr(env, "gym_env", None)  # a Gymnasium task (data.gym_envs.GymEnv)
+        self.evaluator: Any
+        if self.gym_env is not None:
+            self.evaluator = gym_simulator_for(self.gym_env, mpc.shape[0], action_repeat, nthread=nthread)
+        else:
+            self.evaluator = SimulatorEvaluator.from_env(env.dm_env, mpc.shape[0], action_repeat, nthread=nthread)
         self.reset()
 
     def reset(self) -> None:
@@ -127,7 +135,7 @@ class SimulatorAgent:
 
     def __call__(self, obs: np.ndarray, callback: Callback | None = None) -> np.ndarray:
         """Capture the true state, plan, return the action ``[A]`` (``obs`` is not needed)."""
-        self.evaluator.capture(self.env.physics)
+        self.evaluator.capture(self.env.physics if self.gym_env is None else self.gym_env)
         return self.mpc.act(self.evaluator, callback=callback).cpu().numpy().astype(np.float32)
 
     def close(self) -> None:

@@ -129,6 +129,6 @@ def _write_video(path: Path, frames: list[Any], env: Any) -> dict[str, Any]:
     """``frames`` as an animated GIF at ``path``, in real time (one frame per decision)."""
     from world_model.video import write_gif
 
-    fps = 1.0 / (env.dm_env.control_timestep() * env.action_repeat)
+    fps = 1.0 / (env.control_timestep() * env.action_repeat)
     path.parent.mkdir(parents=True, exist_ok=True)
     return {"path": str(path), **write_gif(path, frames, fps)}

@@ -29,7 +29,7 @@ class SearchSpec:
     """domain-task, e.g. ``cartpole-swingup``; None: the trained model's (required with ``"sim"``)."""
     seed: int = 0
     """Seeds the start states, the learned model's rollout noise and the environment."""
-    episode_steps: int = 1000
+    episode_steps: int | None = None
     """Env steps per episode of the real environment."""
     action_repeat: int | None = None
     """With ``"sim"``: env steps per decision (None: the task's default); a trained model fixes its own."""
@@ -94,6 +94,10 @@ def build_search(spec: SearchSpec) -> Search:
                          hidden=spec.hidden or 16)  # fmt: skip
 
     starts_info: list[Any]
+    if model is None and getattr(env, "gym_env", None) is not None:
+        raise UsageError(f"--model sim --task {spec.task}: policy search through the true simulator needs the "
+                         "observations of its rollouts, which it computes for dm-control tasks only; search through "
+                         "a trained model (--model DIR)")  # fmt: skip
     if model is None:
         from world_model.agents.policy_eval import SimulatorPolicyEvaluator
 

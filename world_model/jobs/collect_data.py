@@ -27,7 +27,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--seed", type=nonnegative_int, default=0, help="base seed (default 0)")
     p.add_argument("--action-repeat", type=positive_int, default=None, help="env steps per action (default: PlaNet's)")
     p.add_argument(
-        "--episode-steps", type=positive_int, default=1000, help="env steps per episode, a multiple of the repeat"
+        "--episode-steps", type=positive_int, default=None,
+        help="env steps per episode, a multiple of the repeat (default: 1000, or a gym id's max_episode_steps)"
     )
     p.add_argument("--pixels", action="store_true", help="record 64x64 RGB frames instead of proprio vectors")
     p.add_argument("--workers", type=positive_int, default=1,
@@ -44,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
 
     with _cli.env_errors():
         repeat = args.action_repeat or default_action_repeat(args.task)
-    if args.episode_steps % repeat:
+    if args.episode_steps is not None and args.episode_steps % repeat:
         lo = args.episode_steps // repeat * repeat
         hint = f"e.g. {lo} or {lo + repeat}" if lo else f"e.g. {repeat}"
         raise UsageError(
@@ -94,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
             from world_model.dist import cluster
             from world_model.dist.collection import CollectSpec, collect
 
-            spec = CollectSpec(args.task, args.seed, repeat, args.pixels, args.episode_steps, str(args.out))
+            spec = CollectSpec(args.task, args.seed, repeat, args.pixels, env.episode_steps, str(args.out))
             ray = cluster.start(args.workers if not args.address else None, args.address)
             try:
                 collect(ray, spec, indices, args.workers, lambda r: done(r["index"], r["return"], r["decisions"]))

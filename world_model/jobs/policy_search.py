@@ -58,7 +58,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--discount", type=float, default=0.99, help="γ of the searched return (default 0.99)")
     p.add_argument("--bound", type=positive_float, default=3.0, help="θ is searched in [-bound, bound] (default 3)")
     p.add_argument("--episodes", type=positive_int, default=5, help="real episodes to evaluate the result (default 5)")
-    p.add_argument("--episode-steps", type=positive_int, default=1000, help="env steps per episode (default 1000)")
+    p.add_argument("--episode-steps", type=positive_int, default=None,
+                   help="env steps per episode (default: 1000, or a gym id's max_episode_steps)")
     p.add_argument("--action-repeat", type=positive_int, default=None, help="with sim: env steps per decision")
     p.add_argument("--data", type=Path, default=None, help="with a model: its dataset (default: the one it names)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of starts, search and episodes (default 0)")
@@ -157,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
                 "discount": args.discount, "bound": args.bound, "starts": search.starts_info, **options}  # fmt: skip
     if search.data is not None:
         settings["data"] = str(search.data)
-    results = _cli.planning_results(env, args.optimizer, settings, args.model, args.seed, args.episode_steps)
+    results = _cli.planning_results(env, args.optimizer, settings, args.model, args.seed, env.episode_steps)
     results.update(history=[], search=None)
 
     rec = _open_recording(args, out)

@@ -55,7 +55,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--policy", type=Path, default=None, help="run this policy_search.py policy.pt, no planning")
     p.add_argument("--policy-prior", type=Path, default=None,
                    help="plan, with this policy's rollout among the candidates and the search started there")
-    p.add_argument("--episode-steps", type=positive_int, default=1000, help="env steps per episode (default 1000)")
+    p.add_argument("--episode-steps", type=positive_int, default=None,
+                   help="env steps per episode (default: 1000, or a gym id's max_episode_steps)")
     p.add_argument("--action-repeat", type=positive_int, default=None, help="with sim: env steps per decision")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of env, planner and noise (default 0)")
     p.add_argument("--threads", type=positive_int, default=None,
@@ -156,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     optimizer = "policy" if args.policy is not None else args.optimizer
     out = _cli.prepare_out(out, markers=(RESULTS,))  # only now: every input above is checked
     _cli.unmark_complete(out)
-    results = _cli.planning_results(env, optimizer, settings, args.model, args.seed, args.episode_steps)
+    results = _cli.planning_results(env, optimizer, settings, args.model, args.seed, env.episode_steps)
     results.update(fallbacks=[], threads=args.threads)
     if model is None and args.policy is None:
         results["rollout_threads"] = agent.evaluator.nthread

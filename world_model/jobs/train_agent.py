@@ -36,7 +36,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--seed-episodes", type=positive_int, default=5, help="random episodes first (S, default 5)")
     p.add_argument("--updates-per-episode", type=positive_int, default=100, help="model updates per episode (C)")
     p.add_argument("--eval-every", type=positive_int, default=5000, help="env steps between evaluations (E)")
-    p.add_argument("--episode-steps", type=positive_int, default=1000, help="env steps per episode (default 1000)")
+    p.add_argument("--episode-steps", type=positive_int, default=None,
+                   help="env steps per episode (default: 1000, or a gym id's max_episode_steps)")
     p.add_argument("--optimizer", default=None, help="planner (default cem)")
     p.add_argument("--horizon", type=positive_int, default=None,
                    help="decisions the planner looks ahead (H; default the preset's)")
@@ -151,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     resuming = args.resume and (Path(args.out) / "latest.pt").exists()  # then the run's heads decide (below)
     model_config = _cli.model_config_from_args(args, PRESETS[args.preset].model, check=not resuming)
     if env.max_decisions + 1 < config.length:
-        raise UsageError(f"--episode-steps {args.episode_steps} gives {env.max_decisions} decisions per episode; "
+        raise UsageError(f"--episode-steps {env.episode_steps} gives {env.max_decisions} decisions per episode; "
                          f"preset {args.preset} trains on sequences of {config.length} rows, so give at least "
                          f"{(config.length - 1) * env.action_repeat}")
     out = _cli.prepare_out(args.out, resume=args.resume, markers=("latest.pt", CURVE, "data"))

@@ -85,8 +85,9 @@ def open_loop_summary(predicted: Tensor, true: Tensor) -> dict[str, float]:
 
 @torch.no_grad()
 def value_calibration(model: RSSM, episode: Episode, discount: float, tail: int) -> dict[str, float]:
-    """V(s_t) (with Q heads, Q(s_t, π(s_t))) against the real discounted return after s_t, Σ_k γ^k r_{t+1+k}, for the decisions at least
-    ``tail`` before the episode's end (γ^tail of the return is cut short there)."""
+    """V(s_t) (with Q heads, Q(s_t, π(s_t))) against the real discounted return after s_t,
+    Σ_k γ^k r_{t+1+k}, for the decisions at least ``tail`` before the episode's end (γ^tail of the return is cut
+    short there)."""
     T = episode.obs.shape[0]
     assert 0 <= tail < T - 1, f"tail must be in [0, {T - 2}] for an episode of {T} decisions, got {tail}"
     v = model.terminal_value(beliefs(model, episode)).cpu().double()

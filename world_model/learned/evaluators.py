@@ -9,6 +9,10 @@ return is the Monte Carlo mean Û = (1/m) Σ R⁽ⁱ⁾, standard error σ/√m 
 
 The belief is data: build a new evaluator per decision, or assign ``evaluator.state``.
 
+A model with a continuation head (episodes that end) weighs the reward into imagined state t by the predicted
+probability that s_1..s_{t-1} all went on, and the terminal value by that of s_1..s_H (Dreamer's discount
+weights): no reward after a predicted end counts, and no value is bootstrapped through one.
+
 By default the rollouts take the fast path (``world_model.learned.fast``: fused weights, row chunks, the
 same noise and the same returns up to float rounding); ``fast=False`` uses ``RSSM.imagine`` and
 ``RSSM.reward`` as written, and models whose layers the fast path does not know fall back to it.
@@ -112,14 +116,25 @@ class LatentEvaluator:
         actions = candidates.to(dev, torch.float32).reshape(e, n, 1, H, A).expand(e, n, m, H, A).reshape(-1, H, A)
         start = LatentState(*(x.to(dev)[:, None, None].expand(e, n, m, x.shape[-1]).reshape(e * n * m, -1)
                               for x in self.state))  # fmt: skip
-        states, rewards = self._imagine(start, actions, keep_states=decode or self.value)
+        ends = self.model.cont_head is not None
+        states, rewards = self._imagine(start, actions, keep_states=decode or self.value or ends)
         rewards = rewards.reshape(e, n, m, H)
-        # γ = 1 weighs every step by exactly 1: the same sums without the product's pass
-        per_particle = (rewards if self.discount == 1.0 else rewards * self._weights).sum(-1)  # [e, n, m]
+        alive = None
+        if ends:  # the reward into s_t counts while s_1..s_{t-1} went on; the value while s_1..s_H all did
+            assert states is not None
+            goes_on = torch.sigmoid(self.model.continuation_logits(states)).reshape(e, n, m, H)
+            alive = torch.cumprod(goes_on, -1)
+            before = torch.cat([torch.ones_like(alive[..., :1]), alive[..., :-1]], -1)
+            per_particle = (rewards * self._weights * before).sum(-1)
+        else:  # γ = 1 weighs every step by exactly 1: the same sums without the product's pass
+            per_particle = (rewards if self.discount == 1.0 else rewards * self._weights).sum(-1)  # [e, n, m]
         if self.value:
             assert states is not None
             last = LatentState(states.deter[:, -1], states.stoch[:, -1])
-            per_particle = per_particle + self.discount**H * self.model.terminal_value(last).reshape(e, n, m)
+            terminal_value = self.model.terminal_value(last).reshape(e, n, m)
+            if alive is not None:
+                terminal_value = terminal_value * alive[..., -1]
+            per_particle = per_particle + self.discount**H * terminal_value
         returns = per_particle[..., 0] if m == 1 else per_particle.mean(-1)  # the mean of one is itself
         stderr = per_particle.std(-1, correction=1) / math.sqrt(m) if m > 1 else None
         shown = None

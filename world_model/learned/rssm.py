@@ -78,6 +78,11 @@ class RSSMConfig:
     actor's samples among the candidates of every iteration. 0: no Q heads."""
     q_discount: float = 0.99
     """γ per decision of the Q heads' return, and of the planner's score with them."""
+    continuation: bool = False
+    """A continuation head (Dreamer's): the probability that the episode goes on after each state, learned with the
+    world model from the data's terminal flags, for tasks whose episodes end (Gymnasium's Hopper falls). Planning
+    then counts no reward after a predicted end and bootstraps no value through one. Off for dm-control, whose
+    episodes never end (their runs stay as they were)."""
 
 
 class LatentState(NamedTuple):
@@ -158,6 +163,7 @@ class RSSM(nn.Module):
         actor: bool = False,
         q_heads: int = 0,
         q_discount: float = 0.99,
+        continuation: bool = False,
     ) -> None:
         super().__init__()
         if q_heads and not actor:
@@ -205,13 +211,14 @@ class RSSM(nn.Module):
         if q_heads:
             self.q_ensemble = QEnsemble(feat, self.action_dim, hidden, layers, int(q_heads))
             self.q_target = frozen_copy(self.q_ensemble)
+        self.cont_head: nn.Module | None = mlp(feat, hidden, layers, 1) if continuation else None
 
     @classmethod
     def from_config(cls, config: RSSMConfig, obs_kind: str, obs_shape: tuple[int, ...], action_dim: int) -> RSSM:
         return cls(
             obs_kind, obs_shape, action_dim, deter=config.deter, stoch=config.stoch, hidden=config.hidden,
             layers=config.layers, min_std=config.min_std, embed=config.embed, depth=config.depth, value=config.value,
-            actor=config.actor, q_heads=config.q_heads, q_discount=config.q_discount,
+            actor=config.actor, q_heads=config.q_heads, q_discount=config.q_discount, continuation=config.continuation,
         )  # fmt: skip
 
     @property
@@ -261,6 +268,12 @@ class RSSM(nn.Module):
         if self.value_head is None:
             raise ValueError("this RSSM has no value head (RSSMConfig.value=False)")
         return self.value_head(states.features()).squeeze(-1)
+
+    def continuation_logits(self, states: LatentState) -> Tensor:
+        """``[*B]`` logits of P(the episode goes on after each state) (``RSSMConfig.continuation``)."""
+        if self.cont_head is None:
+            raise ValueError("this RSSM has no continuation head (RSSMConfig.continuation=False)")
+        return self.cont_head(states.features()).squeeze(-1)
 
     def q(self, states: LatentState, action: Tensor, target: bool = False) -> Tensor:
         """Every head's Q ``[K, *B]`` of ``action [*B, A]`` in ``states [*B]`` (``target``: the slow copy's)."""

@@ -14,10 +14,11 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from world_model.learned.critic import polyak, random_pair_min, two_hot_loss
@@ -129,6 +130,38 @@ def batch_tensors(model: RSSM, batch: Mapping[str, Any]) -> tuple[Tensor, Tensor
     return obs, action, reward
 
 
+class Ends(NamedTuple):
+    """Where a batch's episodes end (models with a continuation head): ``mask [B, L]`` 1 on real rows, 0 on the
+    sampler's padding after a short episode; ``terminal [B, L]`` 1 on the row whose observation ended its episode."""
+
+    mask: Tensor
+    terminal: Tensor
+
+
+def batch_ends(model: RSSM, batch: Mapping[str, Any]) -> Ends | None:
+    """The batch's ``Ends`` for a model with a continuation head (all real and none terminal where the batch has no
+    ``mask`` / ``terminal``); None for the others, which train as they always have."""
+    if model.cont_head is None:
+        return None
+    dev = model.device
+    B, L = np.shape(batch["reward"])[:2]
+    mask = batch.get("mask")
+    terminal = batch.get("terminal")
+    mask = torch.ones(B, L, device=dev) if mask is None else torch.as_tensor(mask, dtype=torch.float32, device=dev)
+    terminal = (torch.zeros(B, L, device=dev) if terminal is None
+                else torch.as_tensor(terminal, dtype=torch.float32, device=dev))  # fmt: skip
+    for name, x in (("mask", mask), ("terminal", terminal)):
+        assert tuple(x.shape) == (B, L), f"{name} must be [B, L] = [{B}, {L}], got {list(x.shape)}"
+    return Ends(mask, terminal)
+
+
+def _mean(x: Tensor, mask: Tensor | None) -> Tensor:
+    """The mean of ``x`` over its real rows: all of them without a mask, else Σ mask·x / Σ mask."""
+    if mask is None:
+        return x.mean()
+    return (x * mask).sum() / mask.sum().clamp_min(1.0)
+
+
 def elbo(
     model: RSSM,
     obs: Tensor,
@@ -150,20 +183,36 @@ def elbo(
 
 
 def elbo_and_states(model: RSSM, obs: Tensor, action: Tensor, reward: Tensor, config: TrainConfig,
-                    generator: torch.Generator | None = None, sample: bool = True,
+                    generator: torch.Generator | None = None, sample: bool = True, ends: Ends | None = None,
                     ) -> tuple[Tensor, dict[str, Tensor], LatentState]:  # fmt: skip
-    """``elbo`` and the detached filtered states ``[B, L]`` it observed (what further Q updates reuse)."""
+    """``elbo`` and the detached filtered states ``[B, L]`` it observed (what further Q updates reuse). With
+    ``ends`` (a model with a continuation head) every term averages over the real rows only, and the loss adds the
+    continuation head's cross-entropy against 1 − terminal (``parts["cont_loss"]``)."""
     x = model.preprocess(obs, generator, dequantize=sample)
     out = model.observe(model.encoder(x), action, embedded=True, sample=sample, generator=generator)
     recon = model.decoder(out.states.features())
-    obs_nll = 0.5 * (recon - x).pow(2).flatten(2).sum(-1).mean()
-    reward_nll = 0.5 * (model.reward(out.states) - reward).pow(2).mean()
-    kl = kl_divergence(out.posterior, out.prior).mean()
-    loss = obs_nll + config.reward_scale * reward_nll + config.kl_scale * kl_term(out.posterior, out.prior, config)
+    if ends is None:  # kept as written: runs without a continuation head stay bit for bit the same
+        obs_nll = 0.5 * (recon - x).pow(2).flatten(2).sum(-1).mean()
+        reward_nll = 0.5 * (model.reward(out.states) - reward).pow(2).mean()
+        kl = kl_divergence(out.posterior, out.prior).mean()
+        kl_loss = kl_term(out.posterior, out.prior, config)
+    else:
+        m = ends.mask
+        obs_nll = _mean(0.5 * (recon - x).pow(2).flatten(2).sum(-1), m)
+        reward_nll = _mean(0.5 * (model.reward(out.states) - reward).pow(2), m)
+        kl = _mean(kl_divergence(out.posterior, out.prior), m)
+        kl_loss = kl_term(out.posterior, out.prior, config, m)
+    loss = obs_nll + config.reward_scale * reward_nll + config.kl_scale * kl_loss
     parts = {"loss": loss, "obs_nll": obs_nll, "reward_nll": reward_nll, "kl": kl}  # "loss": the world model's
+    if ends is not None:
+        cont = F.binary_cross_entropy_with_logits(model.continuation_logits(out.states), 1.0 - ends.terminal,
+                                                  reduction="none")  # fmt: skip
+        parts["cont_loss"] = _mean(cont, ends.mask)
+        loss = loss + parts["cont_loss"]
+        parts["loss"] = loss
     states = out.states.detach()
     if model.q_ensemble is not None:
-        parts["value_loss"], parts["actor_loss"] = q_losses(model, states, action, reward, config, generator)
+        parts["value_loss"], parts["actor_loss"] = q_losses(model, states, action, reward, config, generator, ends)
         loss = loss + config.value_scale * parts["value_loss"]
     elif model.actor_head is not None:  # the actor's term is applied apart (train_step)
         if config.actor_value not in ACTOR_VALUES:
@@ -174,13 +223,13 @@ def elbo_and_states(model: RSSM, obs: Tensor, action: Tensor, reward: Tensor, co
         parts["value_loss"] = value_loss(model, out.states.detach(), reward, config) if imagined is None else imagined
         loss = loss + config.value_scale * parts["value_loss"]
     elif model.value_head is not None:  # minimized with the rest, reported apart (its scale is the return's)
-        parts["value_loss"] = value_loss(model, out.states.detach(), reward, config)
+        parts["value_loss"] = value_loss(model, out.states.detach(), reward, config, ends)
         loss = loss + config.value_scale * parts["value_loss"]
     return loss, parts, states
 
 
 def q_losses(model: RSSM, states: LatentState, action: Tensor, reward: Tensor, config: TrainConfig,
-             generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:  # fmt: skip
+             generator: torch.Generator | None = None, ends: Ends | None = None) -> tuple[Tensor, Tensor]:  # fmt: skip
     """TD-MPC2's Q and actor losses (``critic``) from the detached filtered states ``[B, L]`` of a batch.
 
     From ``q_starts`` starts s_t (t <= L − 1 − k, k = ``q_rollout``) the prior rolls out ŝ_{t+j} under the data's
@@ -188,7 +237,8 @@ def q_losses(model: RSSM, states: LatentState, action: Tensor, reward: Tensor, c
     regressed (two-hot cross-entropy) to r_{t+j+1} + γ · min of a random target pair at (s_{t+1+j}, π(s_{t+1+j})),
     the filtered next state and the actor's sampled action there; step j weighs ρ^j. The actor loss is minus the
     heads' mean Q at its sampled action on every ŝ, over the batch's mean |Q|, minus its entropy bonus. Only the
-    Q heads may take the first loss's gradient and only the actor the second's (``train_step``)."""
+    Q heads may take the first loss's gradient and only the actor the second's (``train_step``). With ``ends``,
+    no target bootstraps past a terminal row, and a step whose action row is padding counts in neither loss."""
     assert model.q_ensemble is not None and model.actor_head is not None, "needs the Q heads and the actor head"
     B, L = action.shape[:2]
     k = config.q_rollout
@@ -210,11 +260,17 @@ def q_losses(model: RSSM, states: LatentState, action: Tensor, reward: Tensor, c
             following = LatentState(states.deter[b, t + j + 1], states.stoch[b, t + j + 1])
             bootstrap = random_pair_min(model.q(following, model.policy(following, action_noise[j]), target=True),
                                         generator)  # fmt: skip
+            if ends is not None:
+                bootstrap = bootstrap * (1.0 - ends.terminal[b, t + j + 1])
             target = reward[b, t + j + 1] + model.q_discount * bootstrap
         logits = model.q_ensemble.logits(state.features(), taken)  # [K, N, bins]
-        q_loss = q_loss + config.q_rho**j * two_hot_loss(logits, target.expand(logits.shape[:-1])).mean(-1).sum(0)
+        errors = two_hot_loss(logits, target.expand(logits.shape[:-1]))  # [K, N]
+        real = None if ends is None else ends.mask[b, t + j + 1]
+        per_head = errors.mean(-1) if real is None else (errors * real).sum(-1) / real.sum().clamp_min(1.0)
+        q_loss = q_loss + config.q_rho**j * per_head.sum(0)
         rolled.append(state)
-        weights.append(torch.full((N,), config.q_rho**j, device=action.device))
+        weight = torch.full((N,), config.q_rho**j, device=action.device)
+        weights.append(weight if real is None else weight * real)
         if j + 1 < k:
             with torch.no_grad():
                 state = model.prior_step(state, taken, state_noise[j])
@@ -272,25 +328,37 @@ def actor_critic_losses(model: RSSM, starts: LatentState, config: TrainConfig, g
     return actor_loss, value_loss
 
 
-def lambda_returns(reward: Tensor, value: Tensor, discount: float, lam: float) -> Tensor:
+def lambda_returns(reward: Tensor, value: Tensor, discount: float, lam: float, cont: Tensor | None = None) -> Tensor:
     """TD(λ) targets ``[B, L - 1]`` for the states 0..L-2 of sequences ``[B, L]``: G_{L-1} = V_{L-1} and
     G_t = r_{t+1} + γ((1 − λ) V_{t+1} + λ G_{t+1}), where r_{t+1} (``reward[:, t + 1]``) is the reward of the
-    action that left state t (the episode layout of ``rssm``)."""
+    action that left state t (the episode layout of ``rssm``); ``cont [B, L]`` (1 − terminal) stops a return at the
+    end of an episode."""
     B, L = reward.shape
     assert tuple(value.shape) == (B, L), f"value must be [B, L] = [{B}, {L}], got {list(value.shape)}"
     out = torch.empty(B, L - 1, dtype=value.dtype, device=value.device)
     g = value[:, -1]
     for t in range(L - 2, -1, -1):
-        g = reward[:, t + 1] + discount * ((1.0 - lam) * value[:, t + 1] + lam * g)
+        if cont is None:
+            g = reward[:, t + 1] + discount * ((1.0 - lam) * value[:, t + 1] + lam * g)
+        else:  # cont[:, t + 1] = 0: state t + 1 ended the episode, nothing follows it
+            g = reward[:, t + 1] + discount * cont[:, t + 1] * ((1.0 - lam) * value[:, t + 1] + lam * g)
         out[:, t] = g
     return out
 
 
-def value_loss(model: RSSM, states: LatentState, reward: Tensor, config: TrainConfig) -> Tensor:
+def value_loss(model: RSSM, states: LatentState, reward: Tensor, config: TrainConfig,
+               ends: Ends | None = None) -> Tensor:  # fmt: skip
     """0.5 · squared error of V(s_t) against its TD(λ) targets (no gradient through the targets), over the
     (detached) filtered states ``[B, L]`` of a training batch: the value of the policy that collected the data;
     with ``value_expectile`` τ ≠ 0.5, the τ-expectile loss instead (``expectile_loss``)."""
     v = model.value(states)
+    if ends is not None:  # no return goes past a terminal row; padding counts nowhere
+        with torch.no_grad():
+            target = lambda_returns(reward, v.detach(), config.value_discount, config.value_lambda,
+                                    1.0 - ends.terminal)  # fmt: skip
+        error = target - v[:, :-1]
+        weight = torch.where(error < 0, 1.0 - config.value_expectile, config.value_expectile)
+        return _mean(weight * error.pow(2), ends.mask[:, 1:])
     with torch.no_grad():
         target = lambda_returns(reward, v.detach(), config.value_discount, config.value_lambda)
     if config.value_expectile == 0.5:  # kept as written: 0.5-expectile runs stay bit for bit the same
@@ -307,27 +375,27 @@ def expectile_loss(error: Tensor, tau: float) -> Tensor:
     return (weight * error.pow(2)).mean()
 
 
-def kl_term(posterior: Gaussian, prior: Gaussian, config: TrainConfig) -> Tensor:
+def kl_term(posterior: Gaussian, prior: Gaussian, config: TrainConfig, mask: Tensor | None = None) -> Tensor:
     """The clamped KL of the loss, from Gaussians ``[B, L, S]`` (or any ``[*B, S]``).
 
     Its value is ``free_nats_clamp(KL, config)``; its gradient is 2α·∇clamp(KL(sg q ‖ p)) +
     2(1 − α)·∇clamp(KL(q ‖ sg p)), α = ``kl_balance`` (DreamerV2's KL balancing, scaled so that α = 0.5
     is exactly the plain KL's gradient)."""
     a = config.kl_balance
-    to_prior = free_nats_clamp(kl_divergence(detach_gaussian(posterior), prior), config)
-    to_post = free_nats_clamp(kl_divergence(posterior, detach_gaussian(prior)), config)
+    to_prior = free_nats_clamp(kl_divergence(detach_gaussian(posterior), prior), config, mask)
+    to_post = free_nats_clamp(kl_divergence(posterior, detach_gaussian(prior)), config, mask)
     # Both terms have the same value; subtracting one detached copy keeps the loss's value.
     return 2.0 * (a * to_prior + (1.0 - a) * to_post) - to_prior.detach()
 
 
-def free_nats_clamp(kl: Tensor, config: TrainConfig) -> Tensor:
+def free_nats_clamp(kl: Tensor, config: TrainConfig, mask: Tensor | None = None) -> Tensor:
     """The scalar KL term from per-element KLs ``[*B]``: mean(max(KL, f)) (``step``) or max(mean KL, f)
-    (``mean``), f = ``free_nats``."""
+    (``mean``), f = ``free_nats``; with ``mask [*B]`` the means are over its real elements."""
     f = config.free_nats
     if config.free_nats_mode == "step":
-        return torch.clamp(kl, min=f).mean()
+        return _mean(torch.clamp(kl, min=f), mask)
     if config.free_nats_mode == "mean":
-        return torch.clamp(kl.mean(), min=f)
+        return torch.clamp(_mean(kl, mask), min=f)
     raise ValueError(f"free_nats_mode must be one of {FREE_NATS_MODES}, got {config.free_nats_mode!r}")
 
 
@@ -363,14 +431,15 @@ def train_step(
     """
     model.train()
     obs, action, reward = batch_tensors(model, batch)
-    loss, parts, states = elbo_and_states(model, obs, action, reward, config, generator)
+    ends = batch_ends(model, batch)
+    loss, parts, states = elbo_and_states(model, obs, action, reward, config, generator, ends=ends)
     values, finite = _apply(model, optimizer, loss, parts, config, model.model_parameters())
     if model.q_ensemble is None:
         return values, finite
     if finite:
         polyak(model.q_target, model.q_ensemble, config.q_tau)
     for _ in range(config.value_updates - 1):  # value-only updates: the heads alone, on the same states
-        q_loss, actor_loss = q_losses(model, states, action, reward, config, generator)
+        q_loss, actor_loss = q_losses(model, states, action, reward, config, generator, ends)
         _, ok = _apply(model, optimizer, config.value_scale * q_loss, {"actor_loss": actor_loss}, config, [])
         if ok:
             polyak(model.q_target, model.q_ensemble, config.q_tau)

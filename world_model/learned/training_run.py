@@ -9,7 +9,7 @@ seeded) or restoring one from ``latest.pt`` (weights, Adam's state, the generato
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -39,11 +39,20 @@ class TrainingRun:
     """The checkpoint's ``extra`` (empty for a new run)."""
 
 
+def ends_episodes(spec: TaskSpec) -> bool:
+    """Whether a task's episodes may end before their step cap: Gymnasium's may (Hopper falls), dm-control's
+    suite tasks never do, so their models keep no continuation head and train as they always have."""
+    return spec.task.startswith("gym:")
+
+
 def new_run(model_config: RSSMConfig, config: TrainConfig, spec: TaskSpec, seed: int, device: torch.device,
             observations: Sequence[np.ndarray] = ()) -> TrainingRun:  # fmt: skip
     """A fresh RSSM for ``spec``: globals seeded by ``seed``, proprio normalization from ``observations``
-    (each ``[T_i, D]``), Adam, and the batch generator seeded by ``seed``."""
+    (each ``[T_i, D]``), Adam, and the batch generator seeded by ``seed``; a continuation head where the task's
+    episodes can end (``ends_episodes``)."""
     seed_globals(seed)
+    if ends_episodes(spec) and not model_config.continuation:
+        model_config = replace(model_config, continuation=True)
     model = RSSM.from_config(model_config, spec.obs_kind, spec.obs_shape, spec.action_dim)
     if spec.obs_kind == "proprio":
         mean, std = observation_stats(list(observations))

@@ -9,7 +9,8 @@ without noise follows every E env steps and the last one. ``out/curve.csv`` and 
 episode, ``out/latest.pt`` every C updates.
 
 What is on disk decides where a run stands: the episodes in the store (env steps, episodes) and the
-checkpoint's update count (``LoopState``). Train episode j follows (j + 1)·C updates, so resuming after a kill
+checkpoint's update count (``LoopState``). Train episode j follows (j + 1)·C updates (``due``: fewer where episodes
+end early), so resuming after a kill
 anywhere redoes at most the unfinished episode or the updates since the last checkpoint, and a resumed run
 continues bit for bit: every episode, planner and batch is seeded by (seed, its index).
 """
@@ -193,9 +194,8 @@ class OnlineLoop:
         episode, before it is trained on), then the episode planned with noise, appended to the store.
         Returns its curve row (with ``eval_return`` when an evaluation was due)."""
         self.start()
-        S, C = self.config.seed_episodes, self.config.updates_per_episode
-        j = self.store.num_episodes - S
-        if self.step < (j + 1) * C:
+        j = self.store.num_episodes - self.config.seed_episodes
+        if self.step < self.due(j):
             self._update(j)
         self.model.eval()
         index = self.store.num_episodes
@@ -217,10 +217,18 @@ class OnlineLoop:
 
     # ------------------------------------------------------------------------------------------------ parts
 
+    def due(self, j: int) -> int:
+        """Model updates due before train episode j: C, then C more per full episode's env steps collected since
+        the seed episodes ((j + 1)·C where every episode runs its full length, as dm-control's do; an episode that
+        ends early, as Gymnasium's Hopper does when it falls, brings its share of C)."""
+        C, S = self.config.updates_per_episode, self.config.seed_episodes
+        steps = sum(e.steps for e in self.store.entries()[S : S + j]) * self.env.action_repeat
+        return C + C * steps // self.env.episode_steps
+
     def _update(self, j: int) -> None:
-        """Train to (j + 1)·C updates and save; raises KeyboardInterrupt (after saving) when told to stop."""
+        """Train to ``due(j)`` updates and save; raises KeyboardInterrupt (after saving) when told to stop."""
         cfg, C = self.config, self.config.updates_per_episode
-        if self.step == j * C and j > 0:  # the newest episode is not trained on yet: a held-out check
+        if j > 0 and self.step == self.due(j - 1):  # the newest episode is not trained on yet: a held-out check
             with self._timed("held_out_check"):
                 newest = self.store.indices()[-1]
                 held = SequenceSampler(self.store, self.train_config.batch, self.train_config.length,
@@ -231,7 +239,7 @@ class OnlineLoop:
         self.model.train()
         with self._timed("updates"):
             batches = BlockSeededBatches(self.sampler, cfg.seed, C, start=self.step)
-            result = train(self.model, self.adam, batches, self.train_config, steps=(j + 1) * C,
+            result = train(self.model, self.adam, batches, self.train_config, steps=self.due(j),
                            start_step=self.step, generator=self.generator, should_stop=self.should_stop)  # fmt: skip
         self.step = result.step
         self.last.update(loss=float(result.last.get("loss", float("nan"))))
