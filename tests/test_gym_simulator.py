@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -9,6 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 import torch
+from conftest import run_script
 
 from planner import MPC, RolloutEvaluator, make_optimizer
 from world_model.sim.gym_simulator import (
@@ -289,3 +292,17 @@ def test_cem_through_the_simulator_runs_half_cheetah() -> None:
         total += env.step(action)[1]
     ev.close()
     assert total > 500.0, total  # 1207 with seed 0; random actions: −71
+
+
+def test_run_mpc_and_the_sweep_plan_gym_tasks_through_the_true_simulator(tmp_path: Path) -> None:
+    common = ["--model", "sim", "--episodes", 1, "--episode-steps", 30, "--preset", "tiny", "--rerun", "off"]
+    for task in ("gym:Hopper-v5", "gym:Pendulum-v1"):  # the batched MuJoCo path and the deep-copy one
+        out = tmp_path / task.replace(":", "-")
+        r = run_script("run_mpc", "--task", task, *common, "--out", out)
+        assert r.returncode == 0, r.stderr[-2000:]
+        results = json.loads((out / "results.json").read_text())
+        assert results["task"] == task and results["episode_steps"] == 30 and len(results["returns"]) == 1
+    sweep = run_script("sweep", "--job", "run-mpc", "--task", "gym:Pendulum-v1", "--seed", 0, "--out",
+                       tmp_path / "sweep", "--", *common)  # fmt: skip
+    assert sweep.returncode == 0, sweep.stderr[-2000:]
+    assert (tmp_path / "sweep" / "gym:Pendulum-v1" / "cem" / "s0" / "results.json").is_file()

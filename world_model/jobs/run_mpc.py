@@ -160,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     results = _cli.planning_results(env, optimizer, settings, args.model, args.seed, env.episode_steps)
     results.update(fallbacks=[], threads=args.threads)
     if model is None and args.policy is None:
-        results["rollout_threads"] = agent.evaluator.nthread
+        results["rollout_threads"] = getattr(agent.evaluator, "nthread", 1)  # deep copies step on this thread
     config = EpisodeConfig(episodes=args.episodes, seed=args.seed, video=args.video, video_size=args.video_size)
     rec = _recording.recording_from_args(args, out, "run_mpc", layout="mpc")
     try:
