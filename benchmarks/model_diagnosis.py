@@ -96,7 +96,7 @@ def run(model_dir: Path, episodes: int, preset: str | None, particles: int, tail
     keys = [("return",)] + [(part, k) for part in ("open_loop_mean_path", "open_loop_sampled")
                             for k in ("bias", "corr", "rmse", "true_mean", "predicted_mean")]  # fmt: skip
     if model.has_terminal_value:
-        keys += [("value", k) for k in ("corr", "value_mean", "return_mean", "value_std", "return_std")]
+        keys += [("value", k) for k in ("corr", "value_mean", "return_mean", "ratio", "value_std", "return_std")]
     return {
         "task": spec.task, "model": str(model_dir), "preset": preset, "horizon": p.horizon, "particles": particles,
         "value_head": model.has_terminal_value, "q_heads": model.q_ensemble is not None, "value_discount": discount,

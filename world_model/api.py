@@ -95,8 +95,9 @@ def train_model(data: str | Path, out: str | Path, steps: int, *, preset: str = 
 
 
 def online_loop(task: str, out: str | Path, env_steps: int, *, preset: str = "cpu", seed: int = 0,
-                optimizer: str = "cem", horizon: int | None = None, device: str = "cpu", episode_steps: int | None = None,
-                log: Callable[[str], None] = print, **schedule: Any) -> OnlineLoop:  # fmt: skip
+                optimizer: str = "cem", horizon: int | None = None, device: str = "cpu",
+                episode_steps: int | None = None, log: Callable[[str], None] = print,
+                **schedule: Any) -> OnlineLoop:  # fmt: skip
     """The online loop on ``task`` in the run folder ``out`` (its episodes in ``out/data``), ready to ``run()`` or
     to step with ``start()`` and ``episode()``. A folder holding a run continues it (its planner and training
     settings are the run's). ``schedule``: ``LoopConfig``'s ``seed_episodes``, ``updates_per_episode``,

@@ -87,7 +87,7 @@ def open_loop_summary(predicted: Tensor, true: Tensor) -> dict[str, float]:
 def value_calibration(model: RSSM, episode: Episode, discount: float, tail: int) -> dict[str, float]:
     """V(s_t) (with Q heads, Q(s_t, π(s_t))) against the real discounted return after s_t,
     Σ_k γ^k r_{t+1+k}, for the decisions at least ``tail`` before the episode's end (γ^tail of the return is cut
-    short there)."""
+    short there); ``ratio`` is value_mean / return_mean (nan where nothing was earned)."""
     T = episode.obs.shape[0]
     assert 0 <= tail < T - 1, f"tail must be in [0, {T - 2}] for an episode of {T} decisions, got {tail}"
     v = model.terminal_value(beliefs(model, episode)).cpu().double()
@@ -97,5 +97,7 @@ def value_calibration(model: RSSM, episode: Episode, discount: float, tail: int)
         after[t] = r[t + 1] + discount * after[t + 1]
     n = T - tail
     v, after = v[:n], after[:n]
-    return {"value_mean": float(v.mean()), "return_mean": float(after.mean()), "corr": _corr(v, after),
+    ratio = float(v.mean() / after.mean()) if float(after.mean()) > 0 else math.nan
+    return {"value_mean": float(v.mean()), "return_mean": float(after.mean()), "ratio": ratio,
+            "corr": _corr(v, after),
             "value_std": float(v.std()), "return_std": float(after.std())}  # fmt: skip
