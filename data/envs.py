@@ -144,6 +144,16 @@ def _check_positive_int(what: str, value: object) -> int:
     return int(value)
 
 
+def checked_action(env: Any, action: np.ndarray) -> np.ndarray:
+    """``action`` as float64 clipped to ``env``'s bounds; ValueError for a wrong shape or a non-finite entry."""
+    a = np.asarray(action, dtype=np.float64)
+    if a.shape != env.action_shape:
+        raise ValueError(f"{env.task}: action must have shape {list(env.action_shape)}, got {list(a.shape)}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{env.task}: action must be finite, got {a.tolist()}")
+    return np.clip(a, env.action_low, env.action_high)
+
+
 class Env:
     """One dm-control task behind a small API: ``reset() -> obs``, ``step(action) -> (obs, reward, done)``.
 
@@ -216,12 +226,7 @@ class Env:
         """Apply ``action`` (clipped to bounds) for ``action_repeat`` env steps; reward is their sum."""
         if self._steps is None:
             raise RuntimeError(f"{self.task}: call reset() before step() (and after an episode is done)")
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != self.action_shape:
-            raise ValueError(f"{self.task}: action must have shape {list(self.action_shape)}, got {list(a.shape)}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"{self.task}: action must be finite, got {a.tolist()}")
-        a = np.clip(a, self.action_low, self.action_high)
+        a = checked_action(self, action)
         reward = 0.0
         last = False
         for _ in range(self.action_repeat):

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from data.envs import RenderError, UnknownTaskError
+from data.envs import RenderError, UnknownTaskError, checked_action
 
 PREFIX = "gym:"
 DEFAULT_GYM_EPISODE_STEPS = 1000  # for ids registered without max_episode_steps
@@ -213,12 +213,7 @@ class GymEnv:
         """
         if self._steps is None:
             raise RuntimeError(f"{self.task}: call reset() before step() (and after an episode is done)")
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != self.action_shape:
-            raise ValueError(f"{self.task}: action must have shape {list(self.action_shape)}, got {list(a.shape)}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"{self.task}: action must be finite, got {a.tolist()}")
-        a = np.clip(a, self.action_low, self.action_high).astype(self._action_dtype)
+        a = checked_action(self, action).astype(self._action_dtype)
         reward = 0.0
         terminated = truncated = False
         for _ in range(self.action_repeat):
