@@ -210,12 +210,15 @@ def test_the_flag_trains_resumes_plans_and_refuses_what_does_not_fit(tiny_datase
     common = ["--data", tiny_dataset, "--out", out, "--preset", "tiny", "--rerun", "off", "--threads", "1"]
     for flags, message in ((["--q-heads", 1], "expected 0 or an integer >= 2, got 1"),
                            (["--q-heads", 2, "--value", "on"], "--q-heads 2 replaces the value head"),
-                           (["--q-heads", 2, "--actor", "off"], "--q-heads 2 learns the actor's return")):  # fmt: skip
+                           (["--q-heads", 2, "--actor", "off"], "--q-heads 2 learns the actor's return"),
+                           (["--q-tau", 0.1], "--q-tau 0.1 applies to Q heads: add --q-heads K"),
+                           (["--value-updates", 2], "--value-updates 2 applies to Q heads")):  # fmt: skip
         bad = run_script("train_model", *common, "--steps", 2, *flags)
         assert message in one_line_error(bad, 2, "train_model")
         assert not out.exists()
-    r = run_script("train_model", *common, "--steps", 4, "--q-heads", 2, "--value-updates", 2)
+    r = run_script("train_model", *common, "--steps", 4, "--q-heads", 2, "--value-updates", 2, "--q-tau", 0.1)
     assert r.returncode == 0, r.stderr[-2000:]
+    assert torch.load(out / "latest.pt", weights_only=False)["train_config"]["q_tau"] == 0.1
     loaded, _ = load_model(out, expect_task="cartpole-swingup")
     assert loaded.q_ensemble is not None and loaded.value_head is None and loaded.actor_head is not None
     refused = run_script("train_model", *common, "--steps", 6, "--q-heads", 3, "--resume")

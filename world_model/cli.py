@@ -197,6 +197,8 @@ TRAIN_FLAGS: tuple[tuple[str, Callable[[str], Any], str], ...] = (
      "return, Dreamer's) or data (the data's return, which the actor then maximizes, as TD-MPC2's policy)"),
     ("value_updates", positive_int, "with --q-heads, Q and actor updates per model update (those after the first "
      "reuse the batch's filtered states)"),
+    ("q_tau", lambda text: _number(text, float, lambda v: 0.0 < v <= 1.0, "a rate in (0, 1]"),
+     "with --q-heads, the Polyak rate of the Q target per update (TD-MPC2's 0.01)"),
 )
 
 
@@ -259,6 +261,9 @@ def q_heads(text: str) -> int:
 def check_value_flags(args: argparse.Namespace, config: Any) -> None:
     """``--actor-value`` needs the actor head; ``--value-expectile`` shapes the data's value: refused without a value
     head, or with an actor head whose value learns the actor's imagined return."""
+    for flag in ("value_updates", "q_tau"):
+        if getattr(args, flag, None) is not None and not config.q_heads:
+            raise UsageError(f"--{flag.replace('_', '-')} {getattr(args, flag)} applies to Q heads: add --q-heads K")
     given = getattr(args, "actor_value", None)
     if given is not None and not config.actor:
         raise UsageError(f"--actor-value {given} needs the actor head: add --actor on")

@@ -87,7 +87,9 @@ class TrainConfig:
     q_rho: float = 0.5
     """Weight ρ^j of the j-th rolled-out state in the Q and actor losses (TD-MPC2's 0.5)."""
     q_tau: float = 0.01
-    """Polyak rate of the Q target (TD-MPC2's 0.01 per update)."""
+    """Polyak rate of the Q target (TD-MPC2's 0.01 per update). The return propagates about τ per update, so at the
+    ``cpu`` preset's 100 updates per episode (~10k per 100k env steps, TD-MPC2 does 5-10× more) 0.01 leaves Q far
+    short of the return (``benchmarks/q_propagation.py``)."""
     q_starts: int = 128
     """Filtered states of each batch the Q rollouts start from, evenly spaced (0: every state with q_rollout steps
     after it)."""
