@@ -48,22 +48,17 @@ def main(argv: list[str] | None = None) -> int:
     from data.sampler import SequenceSampler
     from data.store import EpisodeStore
     from world_model.learned import diagnosis
-    from world_model.learned.checkpoint import load_model, read_checkpoint
-    from world_model.learned.critic import QEnsemble, frozen_copy, polyak
+    from world_model.learned.checkpoint import build_model, read_checkpoint
+    from world_model.learned.critic import QEnsemble, frozen_copy
     from world_model.learned.networks import mlp
-    from world_model.learned.training import (
-        _apply,
-        batch_ends,
-        batch_tensors,
-        q_losses,
-        train_config_from_dict,
-    )
+    from world_model.learned.training import batch_ends, batch_tensors, train_config_from_dict, value_update
 
     torch.set_num_threads(args.threads)
-    model, _ = load_model(args.model)
+    payload = read_checkpoint(args.model)
+    model, model_config, _ = build_model(payload, args.model)
     if model.q_ensemble is None:
         raise _cli.UsageError(f"--model {args.model}: the model has no Q heads (trained without --q-heads)")
-    config = train_config_from_dict(read_checkpoint(args.model)["train_config"])
+    config = train_config_from_dict(payload["train_config"])
     store = EpisodeStore.open(args.model / "data")
     last = store.indices()[-5:]
     episodes = []
@@ -72,13 +67,12 @@ def main(argv: list[str] | None = None) -> int:
         episodes.append(diagnosis.Episode(torch.as_tensor(ep["obs"]), torch.as_tensor(ep["action"]),
                                           torch.as_tensor(ep["reward"])))  # fmt: skip
     feat, A = model.deter_size + model.stoch_size, model.action_dim
-    hidden = model.q_ensemble.heads[0][0].out_features
-    layers = sum(isinstance(m, torch.nn.Linear) for m in model.q_ensemble.heads[0]) - 1
-    K = len(model.q_ensemble.heads)
+    hidden, layers = model_config.hidden, model_config.layers
     results = []
     for tau in args.tau:
         torch.manual_seed(args.seed)
-        model.q_ensemble = QEnsemble(feat, A, hidden, layers, K)
+        rate = dataclasses.replace(config, q_tau=tau)
+        model.q_ensemble = QEnsemble(feat, A, hidden, layers, model_config.q_heads)
         model.q_target = frozen_copy(model.q_ensemble)
         model.actor_head = mlp(feat, hidden, layers, 2 * A)
         opt = torch.optim.Adam([{"params": list(model.q_ensemble.parameters())},
@@ -93,10 +87,7 @@ def main(argv: list[str] | None = None) -> int:
             with torch.no_grad():
                 x = model.preprocess(obs, g, dequantize=True)
                 states = model.observe(model.encoder(x), action, embedded=True, sample=True, generator=g).states
-            q_loss, actor_loss = q_losses(model, states, action, reward, config, g, batch_ends(model, batch))
-            _, ok = _apply(model, opt, q_loss, {"actor_loss": actor_loss}, config, [])
-            if ok:
-                polyak(model.q_target, model.q_ensemble, tau)
+            value_update(model, opt, states, action, reward, rate, g, batch_ends(model, batch))
             if u % args.every == 0:
                 model.eval()
                 row = {"updates": u, **calibrate(model, episodes, model.q_discount)}

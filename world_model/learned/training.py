@@ -358,9 +358,7 @@ def value_loss(model: RSSM, states: LatentState, reward: Tensor, config: TrainCo
         with torch.no_grad():
             target = lambda_returns(reward, v.detach(), config.value_discount, config.value_lambda,
                                     1.0 - ends.terminal)  # fmt: skip
-        error = target - v[:, :-1]
-        weight = torch.where(error < 0, 1.0 - config.value_expectile, config.value_expectile)
-        return _mean(weight * error.pow(2), ends.mask[:, 1:])
+        return expectile_loss(target - v[:, :-1], config.value_expectile, ends.mask[:, 1:])
     with torch.no_grad():
         target = lambda_returns(reward, v.detach(), config.value_discount, config.value_lambda)
     if config.value_expectile == 0.5:  # kept as written: 0.5-expectile runs stay bit for bit the same
@@ -368,13 +366,13 @@ def value_loss(model: RSSM, states: LatentState, reward: Tensor, config: TrainCo
     return expectile_loss(target - v[:, :-1], config.value_expectile)
 
 
-def expectile_loss(error: Tensor, tau: float) -> Tensor:
+def expectile_loss(error: Tensor, tau: float, mask: Tensor | None = None) -> Tensor:
     """Mean of |τ − 1(error < 0)| · error² (``error`` = target − prediction): the τ-expectile's regression loss;
-    τ = 0.5 is half the squared error."""
+    τ = 0.5 is half the squared error. With ``mask``, the mean over its real elements."""
     if not 0.0 < tau < 1.0:
         raise ValueError(f"value_expectile must be in (0, 1), got {tau}")
     weight = torch.where(error < 0, 1.0 - tau, tau)
-    return (weight * error.pow(2)).mean()
+    return _mean(weight * error.pow(2), mask)
 
 
 def kl_term(posterior: Gaussian, prior: Gaussian, config: TrainConfig, mask: Tensor | None = None) -> Tensor:
@@ -441,11 +439,19 @@ def train_step(
     if finite:
         polyak(model.q_target, model.q_ensemble, config.q_tau)
     for _ in range(config.value_updates - 1):  # value-only updates: the heads alone, on the same states
-        q_loss, actor_loss = q_losses(model, states, action, reward, config, generator, ends)
-        _, ok = _apply(model, optimizer, config.value_scale * q_loss, {"actor_loss": actor_loss}, config, [])
-        if ok:
-            polyak(model.q_target, model.q_ensemble, config.q_tau)
+        value_update(model, optimizer, states, action, reward, config, generator, ends)
     return values, finite
+
+
+def value_update(model: RSSM, optimizer: torch.optim.Optimizer, states: LatentState, action: Tensor, reward: Tensor,
+                 config: TrainConfig, generator: torch.Generator | None = None, ends: Ends | None = None) -> bool:
+    """One update of the Q heads and the actor alone (``q_losses`` on the detached filtered states ``[B, L]``), then
+    the target's Polyak step; False (nothing applied) when a loss or gradient was not finite."""
+    q_loss, actor_loss = q_losses(model, states, action, reward, config, generator, ends)
+    _, ok = _apply(model, optimizer, config.value_scale * q_loss, {"actor_loss": actor_loss}, config, [])
+    if ok:
+        polyak(model.q_target, model.q_ensemble, config.q_tau)
+    return ok
 
 
 def _apply(model: RSSM, optimizer: torch.optim.Optimizer, loss: Tensor, parts: dict[str, Tensor], config: TrainConfig,
