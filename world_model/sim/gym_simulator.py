@@ -46,15 +46,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from planner.protocols import Rollout, batch_dims
+from planner.protocols import Rollout
 from world_model.sim.gym_rewards import GYM_REWARDS, StepBatch, class_name, gym_reward
+from world_model.sim.simulator import captured_batch_dims, state_offset
 
 _FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS
-
-
-def _offset(model: mujoco.MjModel, below: int) -> int:
-    """Where a component starts in a FULLPHYSICS state vector: the size of the components before it."""
-    return mujoco.mj_stateSize(model, int(_FULL) & below)
 
 
 def _env_name(env: Any) -> str:
@@ -99,23 +95,6 @@ def _envs(env: Any | Sequence[Any]) -> tuple[list[Any], bool]:
     return envs, many
 
 
-def _lead(who: str, candidates: Tensor, shape: tuple[int, ...], captured: int, many: bool) -> tuple[int, ...]:
-    """Check candidates against the shape and the number of captured envs; the leading dims."""
-    lead = batch_dims(candidates, shape, who)
-    if len(lead) == 1 and many:
-        raise ValueError(
-            f"{who}: {captured} environments captured, so candidates must be [E={captured}, N, *{list(shape)}], "
-            f"got {list(candidates.shape)}"
-        )
-    e = lead[0] if len(lead) == 2 else 1
-    if e != captured:
-        raise ValueError(
-            f"{who}: candidates {list(candidates.shape)} are for E={e} environments but "
-            f"{captured} state(s) were captured"
-        )
-    return lead
-
-
 class GymSimulatorEvaluator:
     """Scores action sequences ``[N, H, A]`` (or ``[E, N, H, A]``) by their true return in a Gymnasium MuJoCo env.
 
@@ -154,8 +133,8 @@ class GymSimulatorEvaluator:
         self._datas = [mujoco.MjData(model) for _ in range(max(1, nthread))]
         self._scratch: dict[int, tuple[mujoco.MjModel, mujoco.MjData]] = {}
         self._sizes = (model.nq, model.nv, model.nu, model.nbody, mujoco.mj_stateSize(model, _FULL))
-        self._qpos = _offset(model, int(mujoco.mjtState.mjSTATE_TIME))
-        self._qvel = _offset(model, int(mujoco.mjtState.mjSTATE_TIME | mujoco.mjtState.mjSTATE_QPOS))
+        self._qpos = state_offset(model, int(mujoco.mjtState.mjSTATE_TIME))
+        self._qvel = state_offset(model, int(mujoco.mjtState.mjSTATE_TIME | mujoco.mjtState.mjSTATE_QPOS))
         self.capture(env)
 
     # ------------------------------------------------------------------ state
@@ -200,7 +179,7 @@ class GymSimulatorEvaluator:
 
     def rollout(self, candidates: Tensor, with_states: bool = True) -> Rollout:
         """Returns, per-decision rewards ``[N, H]`` and states ``[N, H, nq + nv]`` (qpos ‖ qvel after each decision)."""
-        lead = _lead("GymSimulatorEvaluator", candidates, self.shape, self.num_envs, self._batched)
+        lead = captured_batch_dims("GymSimulatorEvaluator", candidates, self.shape, self.num_envs, self._batched)
         if self._pool is None:
             raise RuntimeError("GymSimulatorEvaluator: used after close()")
         e, n = self.num_envs, lead[-1]
@@ -383,7 +362,7 @@ class DeepCopySimulatorEvaluator:
     def rollout(self, candidates: Tensor, with_states: bool = True) -> Rollout:
         """Returns, per-decision rewards ``[N, H]`` and, where observations are arrays, the observation after each
         decision ``[N, H, obs_dim]`` (the last one repeated once the episode ended)."""
-        lead = _lead("DeepCopySimulatorEvaluator", candidates, self.shape, self.num_envs, self._batched)
+        lead = captured_batch_dims("DeepCopySimulatorEvaluator", candidates, self.shape, self.num_envs, self._batched)
         e, n = self.num_envs, lead[-1]
         h, r = self.horizon, self.action_repeat
         actions = candidates.detach().to("cpu", torch.float64).numpy().reshape(e * n, h, self.shape[1])

@@ -40,9 +40,28 @@ _FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS
 RewardPath = Literal["vectorized", "python", "auto"]
 
 
-def _offset(model: mujoco.MjModel, below: int) -> int:
+def state_offset(model: mujoco.MjModel, below: int) -> int:
     """Where a component starts in a FULLPHYSICS state vector: the size of the components before it."""
     return mujoco.mj_stateSize(model, int(_FULL) & below)
+
+
+def captured_batch_dims(who: str, candidates: Tensor, shape: tuple[int, ...], captured: int,
+                        many: bool) -> tuple[int, ...]:  # fmt: skip
+    """The leading dims of ``candidates`` (``batch_dims``), checked against the ``captured`` env states: ``[N, *shape]``
+    for one captured alone, ``[E, N, *shape]`` with E = ``captured`` when several were (``many``)."""
+    lead = batch_dims(candidates, shape, who)
+    if len(lead) == 1 and many:
+        raise ValueError(
+            f"{who}: {captured} environments captured, so candidates must be [E={captured}, N, *{list(shape)}], "
+            f"got {list(candidates.shape)}"
+        )
+    e = lead[0] if len(lead) == 2 else 1
+    if e != captured:
+        raise ValueError(
+            f"{who}: candidates {list(candidates.shape)} are for E={e} environments but "
+            f"{captured} state(s) were captured"
+        )
+    return lead
 
 
 class SimulatorEvaluator:
@@ -104,8 +123,8 @@ class SimulatorEvaluator:
         self._datas = [mujoco.MjData(model) for _ in range(max(1, nthread))]
         self._scratch: dict[int, Any] = {}
         self._sizes = (model.nq, model.nv, model.nu, mujoco.mj_stateSize(model, _FULL))
-        self._qpos = _offset(model, int(mujoco.mjtState.mjSTATE_TIME))
-        self._qvel = _offset(model, int(mujoco.mjtState.mjSTATE_TIME | mujoco.mjtState.mjSTATE_QPOS))
+        self._qpos = state_offset(model, int(mujoco.mjtState.mjSTATE_TIME))
+        self._qvel = state_offset(model, int(mujoco.mjtState.mjSTATE_TIME | mujoco.mjtState.mjSTATE_QPOS))
         self.capture(physics)
 
     @classmethod
@@ -153,20 +172,10 @@ class SimulatorEvaluator:
 
     def rollout(self, candidates: Tensor, with_states: bool = True) -> Rollout:
         """Returns, per-decision rewards ``[N, H]`` and states ``[N, H, nq + nv]`` (qpos ‖ qvel after each decision)."""
-        lead = batch_dims(candidates, self.shape, "SimulatorEvaluator")
+        lead = captured_batch_dims("SimulatorEvaluator", candidates, self.shape, self.num_envs, self._batched)
         if self._pool is None:
             raise RuntimeError("SimulatorEvaluator: used after close()")
         e = lead[0] if len(lead) == 2 else 1
-        if len(lead) == 1 and self._batched:
-            raise ValueError(
-                f"SimulatorEvaluator: {self.num_envs} environments captured, so candidates must be "
-                f"[E={self.num_envs}, N, *{list(self.shape)}], got {list(candidates.shape)}"
-            )
-        if e != self.num_envs:
-            raise ValueError(
-                f"SimulatorEvaluator: candidates {list(candidates.shape)} are for E={e} environments but "
-                f"{self.num_envs} state(s) were captured"
-            )
         n = lead[-1]
         h, r, s = self.horizon, self.action_repeat, self.n_sub_steps
         actions = candidates.detach().to("cpu", torch.float64).numpy().reshape(e * n, h, self.nu)
