@@ -195,8 +195,8 @@ TRAIN_FLAGS: tuple[tuple[str, Callable[[str], Any], str], ...] = (
      "return of the data's better behaviour)"),
     ("actor_value", one_of("imagined", "data"), "with --actor on, what the value learns: imagined (the actor's "
      "return, Dreamer's) or data (the data's return, which the actor then maximizes, as TD-MPC2's policy)"),
-    ("value_updates", positive_int, "with --q-heads, Q and actor updates per model update (those after the first "
-     "reuse the batch's filtered states)"),
+    ("value_updates", positive_int, "value updates per model update; those after the first train the value heads "
+     "alone on the batch's filtered states (--q-heads, --value-heads, or --value on without --actor)"),
     ("q_tau", lambda text: _number(text, float, lambda v: 0.0 < v <= 1.0, "a rate in (0, 1]"),
      "with --q-heads, the Polyak rate of the Q target per update (TD-MPC2's 0.01)"),
     ("value_tau", lambda text: _number(text, float, lambda v: 0.0 < v <= 1.0, "a rate in (0, 1]"),
@@ -279,9 +279,13 @@ def q_heads(text: str) -> int:
 def check_value_flags(args: argparse.Namespace, config: Any) -> None:
     """``--actor-value`` needs the actor head; ``--value-expectile`` shapes the data's value: refused without a value
     head, or with an actor head whose value learns the actor's imagined return."""
-    for flag in ("value_updates", "q_tau"):
-        if getattr(args, flag, None) is not None and not config.q_heads:
-            raise UsageError(f"--{flag.replace('_', '-')} {getattr(args, flag)} applies to Q heads: add --q-heads K")
+    if getattr(args, "q_tau", None) is not None and not config.q_heads:
+        raise UsageError(f"--q-tau {args.q_tau} applies to Q heads: add --q-heads K")
+    updates = getattr(args, "value_updates", None)
+    if updates is not None and updates > 1 and not (config.q_heads or config.value_heads or
+                                                    (config.value and not config.actor)):  # fmt: skip
+        raise UsageError(f"--value-updates {updates} needs value heads that learn apart from the model: add --q-heads "
+                         "K, --value-heads K, or --value on without --actor on")
     if getattr(args, "value_tau", None) is not None and not config.value_heads:
         raise UsageError(f"--value-tau {args.value_tau} applies to V heads: add --value-heads K")
     given = getattr(args, "actor_value", None)

@@ -94,8 +94,9 @@ class TrainConfig:
     """Filtered states of each batch the Q rollouts start from, evenly spaced (0: every state with q_rollout steps
     after it)."""
     value_updates: int = 1
-    """Q and actor updates per model update (models with Q heads): those after the first reuse the batch's filtered
-    states with fresh noise, at a fraction of a model update's cost."""
+    """Value updates per model update: those after the first update the value heads alone (the Q heads and their
+    actor, the V ensemble, or the value head of a model without an actor) on the batch's filtered states, each with
+    its target's Polyak step, at a fraction of a model update's cost."""
     openloop_horizon: int = 12
     """Steps rewards are predicted open loop in validation (PlaNet's planning horizon)."""
     value_tau: float = 0.01
@@ -491,25 +492,47 @@ def train_step(
     ends = batch_ends(model, batch)
     loss, parts, states = elbo_and_states(model, obs, action, reward, config, generator, ends=ends)
     values, finite = _apply(model, optimizer, loss, parts, config, model.model_parameters())
-    if model.v_ensemble is not None and finite:
-        polyak(model.v_target, model.v_ensemble, config.value_tau)
-    if model.q_ensemble is None:
-        return values, finite
     if finite:
-        polyak(model.q_target, model.q_ensemble, config.q_tau)
+        _step_target(model, config)
+    if config.value_updates > 1:
+        check_value_updates(model, config.value_updates)
     for _ in range(config.value_updates - 1):  # value-only updates: the heads alone, on the same states
         value_update(model, optimizer, states, action, reward, config, generator, ends)
     return values, finite
 
 
+def check_value_updates(model: RSSM, value_updates: int) -> None:
+    """Value-only updates need heads that learn apart from the world model: Q heads (with their actor), the V
+    ensemble, or the value head of a model without an actor (the actor's imagined value trains with the model)."""
+    if model.q_ensemble is None and model.v_ensemble is None and (model.value_head is None or model.actor_head):
+        raise ValueError(f"value_updates={value_updates} needs Q heads, V heads, or the value head without an actor")
+
+
+def _step_target(model: RSSM, config: TrainConfig) -> None:
+    """The Polyak step of whichever slow target the model has (its Q or V ensemble's), after a finite update."""
+    if model.v_ensemble is not None:
+        polyak(model.v_target, model.v_ensemble, config.value_tau)
+    if model.q_ensemble is not None:
+        polyak(model.q_target, model.q_ensemble, config.q_tau)
+
+
 def value_update(model: RSSM, optimizer: torch.optim.Optimizer, states: LatentState, action: Tensor, reward: Tensor,
                  config: TrainConfig, generator: torch.Generator | None = None, ends: Ends | None = None) -> bool:
-    """One update of the Q heads and the actor alone (``q_losses`` on the detached filtered states ``[B, L]``), then
-    the target's Polyak step; False (nothing applied) when a loss or gradient was not finite."""
-    q_loss, actor_loss = q_losses(model, states, action, reward, config, generator, ends)
-    _, ok = _apply(model, optimizer, config.value_scale * q_loss, {"actor_loss": actor_loss}, config, [])
+    """One update of the value heads alone on the detached filtered states ``[B, L]``, then their target's Polyak
+    step: the Q heads and the actor (``q_losses``), the V ensemble (``v_ensemble_loss``), or the value head of a model
+    without an actor (``value_loss``, its own live bootstrap). False (nothing applied) when a loss or gradient was not
+    finite."""
+    check_value_updates(model, 2)
+    parts: dict[str, Tensor] = {}
+    if model.q_ensemble is not None:
+        loss, parts["actor_loss"] = q_losses(model, states, action, reward, config, generator, ends)
+    elif model.v_ensemble is not None:
+        loss = v_ensemble_loss(model, states, reward, config, generator, ends)
+    else:
+        loss = value_loss(model, states, reward, config, ends)
+    _, ok = _apply(model, optimizer, config.value_scale * loss, parts, config, [])
     if ok:
-        polyak(model.q_target, model.q_ensemble, config.q_tau)
+        _step_target(model, config)
     return ok
 
 
