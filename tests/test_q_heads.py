@@ -212,7 +212,7 @@ def test_the_flag_trains_resumes_plans_and_refuses_what_does_not_fit(tiny_datase
                            (["--q-heads", 2, "--value", "on"], "--q-heads 2 replaces the value head"),
                            (["--q-heads", 2, "--actor", "off"], "--q-heads 2 learns the actor's return"),
                            (["--q-tau", 0.1], "--q-tau 0.1 applies to Q heads: add --q-heads K"),
-                           (["--value-updates", 2], "--value-updates 2 needs value heads that learn apart")):  # fmt: skip
+                           (["--value-updates", 2], "--value-updates 2 needs value heads")):  # fmt: skip
         bad = run_script("train_model", *common, "--steps", 2, *flags)
         assert message in one_line_error(bad, 2, "train_model")
         assert not out.exists()
