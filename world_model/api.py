@@ -35,7 +35,7 @@ from world_model.learned.fit import FitConfig, FitState, fit
 from world_model.learned.training import TrainResult
 from world_model.learned.training_run import resume_run
 from world_model.online import LoopConfig, LoopState, OnlineLoop, PlanConfig, read_curve
-from world_model.presets import DEFAULT_PRESET, PRESETS
+from world_model.presets import PRESETS, loop_preset
 
 __all__ = ["OPTIMIZERS", "collect", "load_agent", "make_env", "make_optimizer", "online_loop", "optimize", "play",
            "read_curve", "train_model"]  # fmt: skip
@@ -110,8 +110,7 @@ def online_loop(task: str, out: str | Path, env_steps: int, *, preset: str | Non
     run, payload = None, None
     if (out / "latest.pt").exists():
         payload = read_checkpoint(out / "latest.pt")
-        preset = preset or payload["extra"].get("preset")
-    preset = preset or DEFAULT_PRESET
+    preset = loop_preset(preset, None if payload is None else payload["extra"].get("preset"))
     if preset not in PRESETS:
         raise ValueError(f"preset {preset!r}: expected one of {', '.join(PRESETS)}")
     plan = PlanConfig.from_preset(PRESETS[preset].planner, optimizer, horizon)

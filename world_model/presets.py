@@ -38,6 +38,14 @@ PRESET_NAMES = ("planet", "cpu", "tiny", "cpu-value")
 DEFAULT_PRESET = "cpu-value"
 
 
+def loop_preset(given: str | None, saved: object = None) -> str:
+    """The online loop's preset: ``given``, else a continued run's own ``saved`` one (runs from before
+    ``DEFAULT_PRESET`` changed continue at theirs), else ``DEFAULT_PRESET``."""
+    if given is not None:
+        return given
+    return saved if isinstance(saved, str) and saved in PRESET_NAMES else DEFAULT_PRESET
+
+
 @dataclass(frozen=True)
 class Preset:
     """Everything a preset name fixes."""

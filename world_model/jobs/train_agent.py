@@ -20,7 +20,7 @@ from typing import Any
 from world_model import cli as _cli  # first: sets MUJOCO_GL before mujoco is imported
 from world_model import recording as _recording
 from world_model.cli import ArgumentParser, RunError, StopFlag, UsageError, nonnegative_int, positive_int
-from world_model.presets import DEFAULT_PRESET, PRESET_NAMES
+from world_model.presets import DEFAULT_PRESET, PRESET_NAMES, loop_preset
 
 CURVE = "curve.csv"  # world_model.online.curve.CURVE, named here without importing torch
 
@@ -113,21 +113,16 @@ def resumed(args: argparse.Namespace, out: Path, spec: Any, plan: Any, device: A
 
 
 def run_preset(args: argparse.Namespace) -> str:
-    """``--preset``, else the run's own when resuming one (runs from before ``cpu-value`` was the default continue
-    at theirs), else ``DEFAULT_PRESET``."""
-    if args.preset is not None:
-        return args.preset
+    """``--preset``, else the run's own when resuming one, else ``DEFAULT_PRESET`` (``presets.loop_preset``)."""
     ckpt = Path(args.out) / "latest.pt"
-    if args.resume and ckpt.exists():
-        from world_model.learned.checkpoint import CheckpointError, read_checkpoint
+    if args.preset is not None or not (args.resume and ckpt.exists()):
+        return loop_preset(args.preset)
+    from world_model.learned.checkpoint import CheckpointError, read_checkpoint
 
-        try:
-            saved = read_checkpoint(ckpt)["extra"].get("preset")
-        except (CheckpointError, KeyError) as e:
-            raise RunError(f"cannot resume from {ckpt}: {e}") from None
-        if saved in PRESET_NAMES:
-            return saved
-    return DEFAULT_PRESET
+    try:
+        return loop_preset(None, read_checkpoint(ckpt)["extra"].get("preset"))
+    except (CheckpointError, KeyError) as e:
+        raise RunError(f"cannot resume from {ckpt}: {e}") from None
 
 
 def progress_bar(bar: Any) -> Any:
