@@ -15,7 +15,9 @@ also timed against the preset's own update, paired the same way: ``versus_preset
 per-pair ratios of their times, ``versus_preset.flops_ratio`` the ratio of their counted FLOPs. With ``--compile``
 (train_agent's ``--compile on``) the update runs its observe loop through ``torch.compile`` and is timed against the
 preset's eager update the same way (its FLOPs are the eager update's: the same matmuls); the first compile is
-timed apart (``compile_s``).
+timed apart (``compile_s``). With ``--fused`` (train_agent's ``--fused on``) the update runs its observe loop with
+the hand-written backward, timed against the eager update the same way (the same matmul FLOPs: its batched weight
+gradients do the same multiply-adds as autograd's per-step ones).
 """
 
 from __future__ import annotations
@@ -44,9 +46,14 @@ def main(argv: list[str] | None = None) -> int:
                    help="time a model with K Q heads and the actor (train_agent's --q-heads) against the preset's")
     p.add_argument("--value-updates", type=_cli.positive_int, default=1, help="with --q-heads: head updates per update")
     p.add_argument("--compile", action="store_true", help="the update with its observe loop compiled, against eager")
+    p.add_argument("--fused", action="store_true", help="the update with the hand-written observe backward, against "
+                   "eager")
     args = p.parse_args(argv)
-    if args.compile and args.q_heads:
-        raise _cli.UsageError("--compile times the preset's update compiled against eager: drop --q-heads")
+    variant = "--compile" if args.compile else "--fused" if args.fused else None
+    if args.compile and args.fused:
+        raise _cli.UsageError("--compile and --fused each time one variant against eager: choose one")
+    if variant and args.q_heads:
+        raise _cli.UsageError(f"{variant} times the preset's update against eager: drop --q-heads")
     if args.value_updates != 1 and not args.q_heads:
         raise _cli.UsageError(f"--value-updates {args.value_updates} needs --q-heads")
     _cli.check_out(args.json.parent, "--json", args.json)
@@ -74,8 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.q_heads:
         model_config = dataclasses.replace(model_config, q_heads=args.q_heads, actor=True, value=False)
         train_config = dataclasses.replace(train_config, value_updates=args.value_updates)
-    if args.compile:
-        train_config = dataclasses.replace(train_config, compile=True)
+    if variant:
+        train_config = dataclasses.replace(train_config, compile=args.compile, fused=args.fused)
     run = new_run(model_config, train_config, spec, args.seed, torch.device("cpu"), observations)
     try:
         sampler = SequenceSampler(store, preset.train.batch, preset.train.length, seed=args.seed)
@@ -103,12 +110,14 @@ def main(argv: list[str] | None = None) -> int:
     else:
         flops, by_op = counted(update)
     versus = None
-    if args.q_heads or args.compile:
+    if args.q_heads or variant:
         plain = new_run(preset.model, preset.train, spec, args.seed, torch.device("cpu"), observations)
         plain_update = updater(plain)
         plain_flops, plain_ops = counted(plain_update)
         if args.compile:
             flops, by_op = plain_flops, plain_ops
+        elif args.fused:  # the same multiply-adds; FlopCounterMode does see them
+            assert abs(flops - plain_flops) <= 1e-2 * plain_flops, (flops, plain_flops)
         clock0 = "cpu" if args.threads == 1 else "wall"
         ratios = [a.get(clock0) / b.get(clock0) for a, b in pb.paired(update, plain_update, args.pairs)]
         versus = {"preset_flops_per_update": plain_flops, "flops_ratio": flops / plain_flops,
@@ -125,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     seconds = sorted(a.get(clock) for a, _ in fma_pairs + sgemm_pairs)
     result = {
         "preset": args.preset, "q_heads": args.q_heads, "value_updates": args.value_updates,
-        "compile": args.compile, "compile_s": compile_s,
+        "compile": args.compile, "compile_s": compile_s, "fused": args.fused,
         "versus_preset": versus, "batch": preset.train.batch, "length": preset.train.length, "task": spec.task,
         "flops_per_update": flops, "flops_by_op": by_op,
         "update_s_median": seconds[len(seconds) // 2], "updates_per_s": 1 / seconds[len(seconds) // 2],
@@ -147,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     _cli.atomic_write_json(args.json, result)
     if args.compile:
         print(f"compiled: {versus['time_ratio']:.3f}x the eager update's time (first compile {compile_s:.0f} s)")
+    elif args.fused:
+        print(f"fused: {versus['time_ratio']:.3f}x the eager update's time")
     elif versus is not None:
         print(f"with {args.q_heads} Q heads and {args.value_updates} value update(s): {versus['time_ratio']:.3f}x the "
               f"preset's update time, {versus['flops_ratio']:.3f}x its FLOPs")

@@ -203,6 +203,9 @@ TRAIN_FLAGS: tuple[tuple[str, Callable[[str], Any], str], ...] = (
      "with --value-heads, the Polyak rate of the V target per update (default 0.01)"),
     ("compile", lambda text: one_of("on", "off")(text) == "on", "on: the update's observe loop through "
      "torch.compile (faster after a first compile of minutes; another rounding, so kept with the run; default off)"),
+    ("fused", lambda text: one_of("on", "off")(text) == "on", "on: the update's observe loop with a hand-written "
+     "backward, its weight gradients batched over the sequence (faster; another rounding, so kept with the run; "
+     "default off)"),
 )
 
 
@@ -213,7 +216,7 @@ def add_train_config_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("training (default: the preset's)")
     for name, kind, text in TRAIN_FLAGS:
         g.add_argument("--" + name.replace("_", "-"), type=kind, default=None, help=text,
-                       metavar="{on,off}" if name == "compile" else None)
+                       metavar="{on,off}" if name in ("compile", "fused") else None)
     g.add_argument("--value", choices=("on", "off"), default=None,
                    help="a value head, learned by TD(lambda) and added at the planning horizon's end")
     g.add_argument("--actor", choices=("on", "off"), default=None,
@@ -279,6 +282,8 @@ def q_heads(text: str) -> int:
 def check_value_flags(args: argparse.Namespace, config: Any) -> None:
     """``--actor-value`` needs the actor head; ``--value-expectile`` shapes the data's value: refused without a value
     head, or with an actor head whose value learns the actor's imagined return."""
+    if getattr(args, "compile", None) and getattr(args, "fused", None):
+        raise UsageError("--compile on and --fused on are two ways to run the observe loop: choose one")
     if getattr(args, "q_tau", None) is not None and not config.q_heads:
         raise UsageError(f"--q-tau {args.q_tau} applies to Q heads: add --q-heads K")
     updates = getattr(args, "value_updates", None)

@@ -105,6 +105,10 @@ class TrainConfig:
     compile: bool = False
     """Run the update's observe loop through ``torch.compile`` (``world_model.learned.compiled``): the same random
     numbers, another rounding, so off by default; a run keeps it."""
+    fused: bool = False
+    """Run the update's observe loop with a hand-written backward (``world_model.learned.fused``): the same random
+    numbers, another rounding (the weight gradients' sums run over the whole sequence at once), so off by default;
+    a run keeps it. Not with ``compile``."""
     on_nonfinite: str = "stop"
     """A non-finite loss or gradient: ``stop`` (raise, keep the last checkpoint) or ``skip`` the batch."""
 
@@ -198,10 +202,16 @@ def elbo_and_states(model: RSSM, obs: Tensor, action: Tensor, reward: Tensor, co
     ``ends`` (a model with a continuation head) every term averages over the real rows only, and the loss adds the
     continuation head's cross-entropy against 1 − terminal (``parts["cont_loss"]``)."""
     x = model.preprocess(obs, generator, dequantize=sample)
+    if config.compile and config.fused:
+        raise ValueError("compile and fused are two ways to run the observe loop: choose one")
     if config.compile:
         from world_model.learned.compiled import compiled_observe
 
         out = compiled_observe(model)(model.encoder(x), action, model.observe_noise(action, sample, generator))
+    elif config.fused:
+        from world_model.learned.fused import fused_observe
+
+        out = fused_observe(model, model.encoder(x), action, model.observe_noise(action, sample, generator))
     else:
         out = model.observe(model.encoder(x), action, embedded=True, sample=sample, generator=generator)
     recon = model.decoder(out.states.features())

@@ -1,0 +1,105 @@
+"""--fused on (TrainConfig.fused): the observe loop with a hand-written backward gives observe's values and
+autograd's gradients up to rounding, draws the same noise, learns the same update, and is kept with the run."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import one_line_error, run_script
+
+from world_model.learned.fused import fused_observe
+from world_model.learned.rssm import RSSM, LatentState, RSSMConfig
+from world_model.learned.training import TrainConfig, make_adam, train_step
+
+SMALL = RSSMConfig(deter=16, stoch=4, hidden=12, layers=1, embed=10, value=True)
+CONFIG = TrainConfig(batch=4, length=8, free_nats_mode="mean", value_expectile=0.7)
+
+
+def batch(seed: int) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(4, 8, 5, generator=g)
+    return {"obs": obs, "action": torch.rand(4, 8, 2, generator=g) * 2 - 1, "reward": obs[..., 0].sigmoid()}
+
+
+def model() -> RSSM:
+    torch.manual_seed(0)
+    m = RSSM.from_config(SMALL, "proprio", (5,), 2)
+    for p in m.parameters():  # larger weights than the initialization's: both signs of every ELU and saturated gates
+        p.data.mul_(2.0)
+    return m
+
+
+def outputs_and_grads(m: RSSM, fused: bool, noise: torch.Tensor | None, state: LatentState | None,
+                      read: tuple[int, ...]) -> tuple[list[torch.Tensor], dict[str, torch.Tensor]]:  # fmt: skip
+    b = batch(0)
+    m.zero_grad()
+    init = None if state is None else LatentState(state.deter.clone().requires_grad_(),
+                                                  state.stoch.clone().requires_grad_())  # fmt: skip
+    embed = m.encoder(m.preprocess(b["obs"]))
+    out = (fused_observe(m, embed, b["action"], noise, init) if fused
+           else m.observe(embed, b["action"], init, embedded=True, noise=noise, sample=noise is not None))  # fmt: skip
+    got = [out.states.deter, out.states.stoch, out.posterior.mean, out.posterior.std, out.prior.mean, out.prior.std,
+           out.last.deter, out.last.stoch]  # fmt: skip
+    g = torch.Generator().manual_seed(5)
+    loss = sum((got[i] * torch.randn(got[i].shape, generator=g)).sum() for i in read)
+    loss.backward()
+    grads = {k: p.grad.clone() for k, p in m.named_parameters() if p.grad is not None}
+    if init is not None:
+        grads |= {"init.deter": init.deter.grad.clone(), "init.stoch": init.stoch.grad.clone()}
+    return got, grads
+
+
+@pytest.mark.parametrize("case", ["sampled", "mean", "from a state", "some outputs read"])
+def test_values_and_gradients_are_observes(case: str) -> None:
+    m = model()
+    noise = None if case == "mean" else m.observe_noise(batch(0)["action"], generator=torch.Generator().manual_seed(2))
+    state = None
+    if case == "from a state":
+        g = torch.Generator().manual_seed(4)
+        state = LatentState(torch.randn(4, 16, generator=g), torch.randn(4, 4, generator=g))
+    read = (1, 4) if case == "some outputs read" else tuple(range(8))
+    (want, want_grads), (got, got_grads) = (outputs_and_grads(m, f, noise, state, read) for f in (False, True))
+    for i, (a, b) in enumerate(zip(want, got, strict=True)):
+        assert a.shape == b.shape and torch.allclose(a, b, rtol=1e-5, atol=1e-6), i
+    assert set(want_grads) == set(got_grads)
+    for k, a in want_grads.items():
+        assert torch.allclose(a, got_grads[k], rtol=1e-4, atol=1e-5), (k, (a - got_grads[k]).abs().max())
+    assert any(a.abs().max() > 0 for a in want_grads.values())
+
+
+def test_a_fused_update_learns_what_the_eager_one_does() -> None:
+    """Five updates each way from the same weights and generator: the losses and weights agree to rounding, and the
+    generator ends in the same state (the same random numbers were drawn)."""
+    runs = []
+    for fused in (False, True):
+        torch.manual_seed(0)
+        m = RSSM.from_config(SMALL, "proprio", (5,), 2)
+        config = dataclasses.replace(CONFIG, fused=fused)
+        opt, g = make_adam(m, config), torch.Generator().manual_seed(1)
+        losses = [train_step(m, opt, batch(i), config, g)[0]["loss"] for i in range(5)]
+        runs.append((losses, m.state_dict(), g.get_state()))
+    (eager, w_eager, g_eager), (fused, w_fused, g_fused) = runs
+    assert eager == pytest.approx(fused, rel=1e-4), (eager, fused)
+    for k in w_eager:
+        assert torch.allclose(w_eager[k], w_fused[k], rtol=1e-3, atol=1e-5), k
+    assert torch.equal(g_eager, g_fused)
+    with pytest.raises(ValueError, match="compile and fused are two ways"):
+        train_step(m, opt, batch(0), dataclasses.replace(CONFIG, fused=True, compile=True), g)
+
+
+def test_the_flag_trains_is_kept_with_the_run_and_refuses_compile(tiny_dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    common = ["--data", tiny_dataset, "--out", out, "--preset", "tiny", "--rerun", "off", "--threads", "1"]
+    bad = run_script("train_model", *common, "--steps", 2, "--fused", "on", "--compile", "on")
+    assert "--compile on and --fused on are two ways" in one_line_error(bad, 2, "train_model")
+    assert not out.exists()
+    r = run_script("train_model", *common, "--steps", 3, "--fused", "on")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert torch.load(out / "latest.pt", weights_only=False)["train_config"]["fused"] is True
+    refused = run_script("train_model", *common, "--steps", 5, "--fused", "off", "--resume")
+    assert "--fused False differs from the run" in one_line_error(refused, 2, "train_model")
+    resumed = run_script("train_model", *common, "--steps", 5, "--resume")
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
