@@ -8,6 +8,7 @@ code (unpacked by ``git archive``, its packages first on PYTHONPATH) and once wi
 and takes each process's CPU time (user + system, from ``wait4``; robust to other jobs on a shared machine) and
 wall time. The medians of the per-round ratios base / head are the speed-ups; the final validation reward error
 (``val_reward_mse`` of the last ``metrics.jsonl`` line) of both is kept, as the issue bounds it at 1.25× the base's.
+``--head-flags "--fused on"`` adds train_model flags to this checkout's side only (a flag the base may not have).
 """
 
 from __future__ import annotations
@@ -29,12 +30,12 @@ from world_model import cli as _cli
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run(tree: Path, data: Path, out: Path, steps: int, env: dict[str, str]) -> dict[str, Any]:
+def run(tree: Path, data: Path, out: Path, steps: int, env: dict[str, str], flags: list[str]) -> dict[str, Any]:
     """One train_model process from ``tree``: its CPU and wall seconds and final validation reward error."""
     t = time.perf_counter()
     proc = subprocess.Popen([sys.executable, str(tree / "scripts" / "train_model.py"), "--data", str(data), "--out",
                              str(out), "--steps", str(steps), "--preset", "cpu", "--threads", "1", "--rerun", "off",
-                             "--eval-every", str(steps), "--checkpoint-every", str(steps)],
+                             "--eval-every", str(steps), "--checkpoint-every", str(steps), *flags],
                             cwd=tree, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - t
@@ -54,6 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, required=True, help="where the results go (written atomically)")
     p.add_argument("--steps", type=_cli.positive_int, default=400, help="updates per process (default 400)")
     p.add_argument("--rounds", type=_cli.positive_int, default=4, help="paired rounds (default 4)")
+    p.add_argument("--head-flags", default="", help='train_model flags for this checkout\'s side (e.g. "--fused on")')
     args = p.parse_args(argv)
     if not (args.data / "meta.json").is_file():
         raise _cli.UsageError(f"--data {args.data}: not a dataset folder (no meta.json)")
@@ -73,17 +75,18 @@ def main(argv: list[str] | None = None) -> int:
         subprocess.run(["tar", "-x", "-C", str(base)], input=archive.stdout, check=True)
         envs = {"base": {**os.environ, "PYTHONPATH": str(base)}, "head": dict(os.environ)}
         trees = {"base": base, "head": ROOT}
+        flags = {"base": [], "head": args.head_flags.split()}
         rounds = []
         for k in range(args.rounds):
             order = ("base", "head") if k % 2 == 0 else ("head", "base")
-            got = {side: run(trees[side], args.data, Path(tmp) / f"{side}-{k}", args.steps, envs[side])
+            got = {side: run(trees[side], args.data, Path(tmp) / f"{side}-{k}", args.steps, envs[side], flags[side])
                    for side in order}  # fmt: skip
             rounds.append(got)
             print(f"round {k + 1}: base {got['base']['cpu_s']:.1f} s, head {got['head']['cpu_s']:.1f} s CPU",
                   file=sys.stderr)
     ratio = lambda key: statistics.median(r["base"][key] / r["head"][key] for r in rounds)  # noqa: E731
     result = {
-        "base": have.stdout.strip(), "head": head, "steps": args.steps,
+        "base": have.stdout.strip(), "head": head, "head_flags": flags["head"], "steps": args.steps,
         "speedup_cpu": ratio("cpu_s"), "speedup_wall": ratio("wall_s"),
         "val_reward_mse": {side: rounds[-1][side]["val_reward_mse"] for side in ("base", "head")},
         "rounds": rounds, "cpu": ckernels.cpu_model(), "cpu_simd": ckernels.simd_flags(),
