@@ -195,6 +195,8 @@ TRAIN_FLAGS: tuple[tuple[str, Callable[[str], Any], str], ...] = (
      "return of the data's better behaviour)"),
     ("actor_value", one_of("imagined", "data"), "with --actor on, what the value learns: imagined (the actor's "
      "return, Dreamer's) or data (the data's return, which the actor then maximizes, as TD-MPC2's policy)"),
+    ("value_rollout", nonnegative_int, "with --value on (no --actor), the value also learns on the prior states this "
+     "many sampled steps out from each filtered state under the data's actions (0: filtered states only)"),
     ("value_updates", positive_int, "value updates per model update; those after the first train the value heads "
      "alone on the batch's filtered states (--q-heads, --value-heads, or --value on without --actor)"),
     ("q_tau", lambda text: _number(text, float, lambda v: 0.0 < v <= 1.0, "a rate in (0, 1]"),
@@ -284,6 +286,10 @@ def check_value_flags(args: argparse.Namespace, config: Any) -> None:
     head, or with an actor head whose value learns the actor's imagined return."""
     if getattr(args, "compile", None) and getattr(args, "fused", None):
         raise UsageError("--compile on and --fused on are two ways to run the observe loop: choose one")
+    rollout = getattr(args, "value_rollout", None)
+    if rollout and not (config.value and not config.actor):
+        raise UsageError(f"--value-rollout {rollout} applies to the value head without an actor: add --value on "
+                         "(and drop --actor on)")
     if getattr(args, "q_tau", None) is not None and not config.q_heads:
         raise UsageError(f"--q-tau {args.q_tau} applies to Q heads: add --q-heads K")
     updates = getattr(args, "value_updates", None)
@@ -313,7 +319,12 @@ def train_config_from_args(args: argparse.Namespace, config: Any, resumed_from: 
         for name, value in given.items():
             refuse_changed("--" + name.replace("_", "-"), value, getattr(config, name), resumed_from)
         return config
-    return dataclasses.replace(config, **given)
+    config = dataclasses.replace(config, **given)
+    rollout = getattr(config, "value_rollout", 0)
+    if rollout and not 0 < rollout < config.length - 1:
+        raise UsageError(f"--value-rollout {rollout}: sequences of --length {config.length} allow 1 to "
+                         f"{config.length - 2}")
+    return config
 
 
 def refuse_changed(flag: str, given: object, saved: object, run: Path) -> None:

@@ -99,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         from world_model.presets import PRESETS
 
         _cli.model_config_from_args(args, PRESETS[args.preset or "cpu"].model)
+        _cli.train_config_from_args(args, PRESETS[args.preset or "cpu"].train)
     out = prepare_out(args.out, resume=args.resume, markers=("latest.pt", METRICS))
     from data.store import DatasetError
 

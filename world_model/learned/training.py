@@ -93,6 +93,10 @@ class TrainConfig:
     q_starts: int = 128
     """Filtered states of each batch the Q rollouts start from, evenly spaced (0: every state with q_rollout steps
     after it)."""
+    value_rollout: int = 0
+    """The value head (of a model without an actor) also learns on prior states: from each filtered state, this many
+    sampled prior steps under the data's actions, V there regressed to the λ-return of the filtered state the data
+    reached (the planner asks V about prior states H steps out; 0: filtered states only)."""
     value_updates: int = 1
     """Value updates per model update: those after the first update the value heads alone (the Q heads and their
     actor, the V ensemble, or the value head of a model without an actor) on the batch's filtered states, each with
@@ -251,7 +255,8 @@ def elbo_and_states(model: RSSM, obs: Tensor, action: Tensor, reward: Tensor, co
         parts["value_loss"] = v_ensemble_loss(model, states, reward, config, generator, ends)
         loss = loss + config.value_scale * parts["value_loss"]
     elif model.value_head is not None:  # minimized with the rest, reported apart (its scale is the return's)
-        parts["value_loss"] = value_loss(model, out.states.detach(), reward, config, ends)
+        parts["value_loss"] = value_loss(model, out.states.detach(), reward, config, ends, action=action,
+                                         generator=generator)  # fmt: skip
         loss = loss + config.value_scale * parts["value_loss"]
     return loss, parts, states
 
@@ -393,22 +398,57 @@ def lambda_returns(reward: Tensor, value: Tensor, discount: float, lam: float, c
     return out
 
 
-def value_loss(model: RSSM, states: LatentState, reward: Tensor, config: TrainConfig,
-               ends: Ends | None = None) -> Tensor:  # fmt: skip
+def value_loss(model: RSSM, states: LatentState, reward: Tensor, config: TrainConfig, ends: Ends | None = None,
+               *, action: Tensor | None = None, generator: torch.Generator | None = None) -> Tensor:  # fmt: skip
     """0.5 · squared error of V(s_t) against its TD(λ) targets (no gradient through the targets), over the
     (detached) filtered states ``[B, L]`` of a training batch: the value of the policy that collected the data;
-    with ``value_expectile`` τ ≠ 0.5, the τ-expectile loss instead (``expectile_loss``)."""
+    with ``value_expectile`` τ ≠ 0.5, the τ-expectile loss instead (``expectile_loss``). With ``value_rollout`` k > 0
+    the loss adds the same regression on the prior states k steps out (``value_rollout_loss``: the batch's
+    ``action [B, L, A]`` and the noise's ``generator``)."""
     v = model.value(states)
-    if ends is not None:  # no return goes past a terminal row; padding counts nowhere
-        with torch.no_grad():
-            target = lambda_returns(reward, v.detach(), config.value_discount, config.value_lambda,
-                                    1.0 - ends.terminal)  # fmt: skip
-        return expectile_loss(target - v[:, :-1], config.value_expectile, ends.mask[:, 1:])
+    cont = None if ends is None else 1.0 - ends.terminal
     with torch.no_grad():
-        target = lambda_returns(reward, v.detach(), config.value_discount, config.value_lambda)
-    if config.value_expectile == 0.5:  # kept as written: 0.5-expectile runs stay bit for bit the same
-        return 0.5 * (v[:, :-1] - target).pow(2).mean()
-    return expectile_loss(target - v[:, :-1], config.value_expectile)
+        target = lambda_returns(reward, v.detach(), config.value_discount, config.value_lambda, cont)
+    if ends is not None:  # no return goes past a terminal row; padding counts nowhere
+        loss = expectile_loss(target - v[:, :-1], config.value_expectile, ends.mask[:, 1:])
+    elif config.value_expectile == 0.5:  # kept as written: 0.5-expectile runs stay bit for bit the same
+        loss = 0.5 * (v[:, :-1] - target).pow(2).mean()
+    else:
+        loss = expectile_loss(target - v[:, :-1], config.value_expectile)
+    if config.value_rollout:
+        assert action is not None, "value_rollout needs the batch's actions"
+        loss = loss + value_rollout_loss(model, states, action, target, config, generator, ends)
+    return loss
+
+
+def value_rollout_loss(model: RSSM, states: LatentState, action: Tensor, target: Tensor, config: TrainConfig,
+                       generator: torch.Generator | None = None, ends: Ends | None = None) -> Tensor:  # fmt: skip
+    """The value's regression on the kind of state the planner asks it about: from each filtered state s_t of
+    ``states [B, L]`` (detached), k = ``value_rollout`` sampled prior steps under the data's actions a_{t+1..t+k},
+    and V of the state reached regressed (the same expectile) to ``target [B, L - 1]``'s λ-return of the filtered state
+    s_{t+k}. The world model takes no gradient. With ``ends``, a rollout that crosses an episode's end, or whose target
+    is padding, counts nowhere."""
+    k = config.value_rollout
+    B, L = action.shape[:2]
+    if not 0 < k < L - 1:
+        raise ValueError(f"value_rollout must be in [1, {L - 2}] for sequences of {L}, got {k}")
+    starts = L - 1 - k  # s_0 .. s_{L-2-k}: each lands on a state that has a target
+    with torch.no_grad():
+        state = LatentState(states.deter[:, :starts].reshape(B * starts, -1),
+                            states.stoch[:, :starts].reshape(B * starts, -1))  # fmt: skip
+        for j in range(1, k + 1):
+            step_action = action[:, j : j + starts].reshape(B * starts, -1)
+            noise = torch.randn(state.stoch.shape, generator=generator, dtype=state.stoch.dtype,
+                                device=state.stoch.device)  # fmt: skip
+            state = model.prior_step(state, step_action, noise)
+    v = model.value(state).reshape(B, starts)
+    error = target[:, k:] - v
+    if ends is None:
+        return expectile_loss(error, config.value_expectile)
+    mask = ends.mask[:, k + 1 :]
+    for j in range(1, k):  # s_{t+j} must not end its episode before the rollout reaches s_{t+k}
+        mask = mask * (1.0 - ends.terminal[:, j : j + starts])
+    return expectile_loss(error, config.value_expectile, mask)
 
 
 def v_ensemble_loss(model: RSSM, states: LatentState, reward: Tensor, config: TrainConfig,
@@ -539,7 +579,7 @@ def value_update(model: RSSM, optimizer: torch.optim.Optimizer, states: LatentSt
     elif model.v_ensemble is not None:
         loss = v_ensemble_loss(model, states, reward, config, generator, ends)
     else:
-        loss = value_loss(model, states, reward, config, ends)
+        loss = value_loss(model, states, reward, config, ends, action=action, generator=generator)
     _, ok = _apply(model, optimizer, config.value_scale * loss, parts, config, [])
     if ok:
         _step_target(model, config)
