@@ -103,3 +103,9 @@ def test_the_flag_trains_is_kept_with_the_run_and_refuses_compile(tiny_dataset: 
     assert "--fused False differs from the run" in one_line_error(refused, 2, "train_model")
     resumed = run_script("train_model", *common, "--steps", 5, "--resume")
     assert resumed.returncode == 0, resumed.stderr[-2000:]
+    straight = tmp_path / "straight"
+    r = run_script("train_model", *[straight if x == out else x for x in common], "--steps", 5, "--fused", "on")
+    assert r.returncode == 0, r.stderr[-2000:]
+    a, b = (torch.load(d / "latest.pt", weights_only=False) for d in (out, straight))
+    for k, v in a["model"].items():  # resumed = uninterrupted, bit for bit (the fused Adam's state included)
+        assert torch.equal(v, b["model"][k]), k

@@ -110,9 +110,9 @@ class TrainConfig:
     """Run the update's observe loop through ``torch.compile`` (``world_model.learned.compiled``): the same random
     numbers, another rounding, so off by default; a run keeps it."""
     fused: bool = False
-    """Run the update's observe loop with a hand-written backward (``world_model.learned.fused``): the same random
-    numbers, another rounding (the weight gradients' sums run over the whole sequence at once), so off by default;
-    a run keeps it. Not with ``compile``."""
+    """Run the update's observe loop with a hand-written backward (``world_model.learned.fused``) and Adam with its
+    fused kernel: the same random numbers, another rounding (the weight gradients' sums run over the whole sequence at
+    once), so off by default; a run keeps it. Not with ``compile``."""
     on_nonfinite: str = "stop"
     """A non-finite loss or gradient: ``stop`` (raise, keep the last checkpoint) or ``skip`` the batch."""
 
@@ -515,15 +515,17 @@ def detach_gaussian(g: Gaussian) -> Gaussian:
 
 
 def make_adam(model: RSSM, config: TrainConfig) -> torch.optim.Adam:
-    """Adam over every parameter at ``lr``; with an actor head, its parameters in a second group at ``actor_lr``."""
+    """Adam over every parameter at ``lr``; with an actor head, its parameters in a second group at ``actor_lr``.
+    With ``fused``, torch's fused Adam kernel (one pass over each parameter instead of several ops)."""
+    kw: dict[str, Any] = {"lr": config.lr, "eps": config.eps, **({"fused": True} if config.fused else {})}
     if model.v_target is not None:  # not the V target
-        return torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=config.lr, eps=config.eps)
+        return torch.optim.Adam([p for p in model.parameters() if p.requires_grad], **kw)
     if model.actor_head is None:
-        return torch.optim.Adam(model.parameters(), lr=config.lr, eps=config.eps)
+        return torch.optim.Adam(model.parameters(), **kw)
     actor = {id(p) for p in model.actor_head.parameters()}
     rest = [p for p in model.parameters() if p.requires_grad and id(p) not in actor]  # not the Q target
     return torch.optim.Adam([{"params": rest}, {"params": list(model.actor_head.parameters()), "lr": config.actor_lr}],
-                            lr=config.lr, eps=config.eps)  # fmt: skip
+                            **kw)  # fmt: skip
 
 
 def train_step(
