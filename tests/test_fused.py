@@ -10,6 +10,7 @@ import pytest
 import torch
 from conftest import one_line_error, run_script
 
+from world_model.learned.fast import fuse, fused_weights
 from world_model.learned.fused import fused_observe
 from world_model.learned.rssm import RSSM, LatentState, RSSMConfig
 from world_model.learned.training import TrainConfig, make_adam, train_step
@@ -88,6 +89,20 @@ def test_a_fused_update_learns_what_the_eager_one_does() -> None:
     assert torch.equal(g_eager, g_fused)
     with pytest.raises(ValueError, match="compile and fused are two ways"):
         train_step(m, opt, batch(0), dataclasses.replace(CONFIG, fused=True, compile=True), g)
+
+
+def test_the_planner_plans_with_the_weights_of_the_last_fused_update() -> None:
+    """Torch's fused Adam writes the parameters without bumping their version counters, which key the planner's
+    cache of rearranged weights: after every update the cached weights must be the model's, not the first ones."""
+    m = model()
+    config = dataclasses.replace(CONFIG, fused=True)
+    opt, g = make_adam(m, config), torch.Generator().manual_seed(1)
+    first = fused_weights(m)
+    for i in range(3):
+        train_step(m, opt, batch(i), config, g)
+        cached, fresh = fused_weights(m), fuse(m)
+        assert cached is not first and torch.equal(cached.w_h, fresh.w_h), f"update {i}: stale planner weights"
+        assert not torch.equal(cached.w_h, first.w_h)
 
 
 def test_the_flag_trains_is_kept_with_the_run_and_refuses_compile(tiny_dataset: Path, tmp_path: Path) -> None:

@@ -519,13 +519,24 @@ def make_adam(model: RSSM, config: TrainConfig) -> torch.optim.Adam:
     With ``fused``, torch's fused Adam kernel (one pass over each parameter instead of several ops)."""
     kw: dict[str, Any] = {"lr": config.lr, "eps": config.eps, **({"fused": True} if config.fused else {})}
     if model.v_target is not None:  # not the V target
-        return torch.optim.Adam([p for p in model.parameters() if p.requires_grad], **kw)
-    if model.actor_head is None:
-        return torch.optim.Adam(model.parameters(), **kw)
-    actor = {id(p) for p in model.actor_head.parameters()}
-    rest = [p for p in model.parameters() if p.requires_grad and id(p) not in actor]  # not the Q target
-    return torch.optim.Adam([{"params": rest}, {"params": list(model.actor_head.parameters()), "lr": config.actor_lr}],
-                            **kw)  # fmt: skip
+        opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], **kw)
+    elif model.actor_head is None:
+        opt = torch.optim.Adam(model.parameters(), **kw)
+    else:
+        actor = {id(p) for p in model.actor_head.parameters()}
+        rest = [p for p in model.parameters() if p.requires_grad and id(p) not in actor]  # not the Q target
+        opt = torch.optim.Adam([{"params": rest}, {"params": list(model.actor_head.parameters()),
+                                                    "lr": config.actor_lr}], **kw)  # fmt: skip
+    if config.fused:
+        opt.register_step_post_hook(_bump_versions)
+    return opt
+
+
+def _bump_versions(optimizer: torch.optim.Optimizer, args: Any, kwargs: Any) -> None:
+    """Mark every parameter as changed. The fused kernel writes the parameters without bumping their version
+    counters, and the planner's cache of rearranged weights (``fast.fused_weights``) is keyed on those counters:
+    without this it would keep planning with the weights of the first update."""
+    torch.autograd.graph.increment_version([p for g in optimizer.param_groups for p in g["params"]])
 
 
 def train_step(
