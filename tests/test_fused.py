@@ -11,7 +11,7 @@ import torch
 from conftest import one_line_error, run_script
 
 from world_model.learned.fast import fuse, fused_weights
-from world_model.learned.fused import fused_observe
+from world_model.learned.fused import fused_observe, loop_kernels
 from world_model.learned.rssm import RSSM, LatentState, RSSMConfig
 from world_model.learned.training import TrainConfig, make_adam, train_step
 
@@ -33,14 +33,21 @@ def model() -> RSSM:
     return m
 
 
-def outputs_and_grads(m: RSSM, fused: bool, noise: torch.Tensor | None, state: LatentState | None,
-                      read: tuple[int, ...]) -> tuple[list[torch.Tensor], dict[str, torch.Tensor]]:  # fmt: skip
-    b = batch(0)
+#: The fused loop's two implementations: kernels.c's (where its AVX-512 build loads) and torch ops.
+LOOPS = [pytest.param("c", marks=pytest.mark.skipif(loop_kernels(torch.device("cpu"), torch.float32) is None,
+                                                    reason="no AVX-512 build of kernels.c here")), "torch"]  # fmt: skip
+
+
+def outputs_and_grads(m: RSSM, loop: str | None, noise: torch.Tensor | None, state: LatentState | None,
+                      read: tuple[int, ...], b: dict[str, torch.Tensor] | None = None,
+                      ) -> tuple[list[torch.Tensor], dict[str, torch.Tensor]]:  # fmt: skip
+    """Outputs and gradients of eager observe (``loop`` None) or the fused loop (``"c"`` or ``"torch"``)."""
+    b = batch(0) if b is None else b
     m.zero_grad()
     init = None if state is None else LatentState(state.deter.clone().requires_grad_(),
                                                   state.stoch.clone().requires_grad_())  # fmt: skip
     embed = m.encoder(m.preprocess(b["obs"]))
-    out = (fused_observe(m, embed, b["action"], noise, init) if fused
+    out = (fused_observe(m, embed, b["action"], noise, init, kernels=loop == "c") if loop is not None
            else m.observe(embed, b["action"], init, embedded=True, noise=noise, sample=noise is not None))  # fmt: skip
     got = [out.states.deter, out.states.stoch, out.posterior.mean, out.posterior.std, out.prior.mean, out.prior.std,
            out.last.deter, out.last.stoch]  # fmt: skip
@@ -53,8 +60,9 @@ def outputs_and_grads(m: RSSM, fused: bool, noise: torch.Tensor | None, state: L
     return got, grads
 
 
+@pytest.mark.parametrize("loop", LOOPS)
 @pytest.mark.parametrize("case", ["sampled", "mean", "from a state", "some outputs read"])
-def test_values_and_gradients_are_observes(case: str) -> None:
+def test_values_and_gradients_are_observes(case: str, loop: str) -> None:
     m = model()
     noise = None if case == "mean" else m.observe_noise(batch(0)["action"], generator=torch.Generator().manual_seed(2))
     state = None
@@ -62,13 +70,31 @@ def test_values_and_gradients_are_observes(case: str) -> None:
         g = torch.Generator().manual_seed(4)
         state = LatentState(torch.randn(4, 16, generator=g), torch.randn(4, 4, generator=g))
     read = (1, 4) if case == "some outputs read" else tuple(range(8))
-    (want, want_grads), (got, got_grads) = (outputs_and_grads(m, f, noise, state, read) for f in (False, True))
+    (want, want_grads), (got, got_grads) = (outputs_and_grads(m, f, noise, state, read) for f in (None, loop))
     for i, (a, b) in enumerate(zip(want, got, strict=True)):
         assert a.shape == b.shape and torch.allclose(a, b, rtol=1e-5, atol=1e-6), i
     assert set(want_grads) == set(got_grads)
     for k, a in want_grads.items():
         assert torch.allclose(a, got_grads[k], rtol=1e-4, atol=1e-5), (k, (a - got_grads[k]).abs().max())
     assert any(a.abs().max() > 0 for a in want_grads.values())
+
+
+@pytest.mark.parametrize("loop", LOOPS)
+def test_sizes_that_leave_partial_tiles(loop: str) -> None:
+    """11 rows (a micro-tile of 8 and one of 3), 3·40 gate columns (seven 16-column blocks and 8 more), a hidden
+    width of 33 and 5 stochastic units: every tail of the C loop's tiles, against eager observe."""
+    torch.manual_seed(3)
+    m = RSSM.from_config(RSSMConfig(deter=40, stoch=5, hidden=33, layers=1, embed=9), "proprio", (5,), 3)
+    g = torch.Generator().manual_seed(6)
+    b = {"obs": torch.randn(11, 6, 5, generator=g), "action": torch.rand(11, 6, 3, generator=g) * 2 - 1}
+    noise = m.observe_noise(b["action"], generator=torch.Generator().manual_seed(2))
+    state = LatentState(torch.randn(11, 40, generator=g), torch.randn(11, 5, generator=g))
+    (want, want_grads), (got, got_grads) = (outputs_and_grads(m, f, noise, state, tuple(range(8)), b)
+                                            for f in (None, loop))  # fmt: skip
+    for i, (a, c) in enumerate(zip(want, got, strict=True)):
+        assert torch.allclose(a, c, rtol=1e-5, atol=1e-6), i
+    for k, a in want_grads.items():
+        assert torch.allclose(a, got_grads[k], rtol=1e-4, atol=1e-5), (k, (a - got_grads[k]).abs().max())
 
 
 def test_a_fused_update_learns_what_the_eager_one_does() -> None:

@@ -1,4 +1,5 @@
-"""The C kernels of ``kernels.c`` (the fused imagination), compiled on first use, called through ctypes.
+"""The C kernels of ``kernels.c`` (the fused imagination, the update's observe loop), compiled on first use, called
+through ctypes.
 
 ``load()`` returns the loaded library, or None when it cannot be had (no C compiler, a failed build,
 ``LATENT_MPC_KERNELS=0``, or not x86-64/aarch64 Linux); ``why_not()`` then says why, and the fast
@@ -42,6 +43,13 @@ EAGER_SLOWDOWN = "about 1.4-1.7x"
 MAX_HEAD = 8
 
 
+#: ``observe_loop``'s pointer fields, in order.
+OBSERVE_POINTERS = ("f_w1z", "f_wih", "f_whh", "f_wq1h", "f_wq2", "b_wq2", "b_wq1h", "b_wih", "b_whh", "b_w1z",
+                    "b_ih", "b_hh", "bq2", "a_part", "e_part", "noise", "hs", "zs", "x", "gh", "rz", "n", "hmn", "q",
+                    "o", "std", "d_h", "d_z", "d_m", "d_s", "d_o", "d_qpre", "d_gi", "d_gh", "d_xpre", "carry_h",
+                    "carry_z", "scratch")  # fmt: skip
+
+
 class RSSMWeights(ctypes.Structure):
     """``rssm_weights`` of kernels.c: sizes and pointers to the packed weights (``fast.pack_weights``)."""
 
@@ -50,12 +58,21 @@ class RSSMWeights(ctypes.Structure):
                 ("w_head", _P * MAX_HEAD), ("b_head", _P * MAX_HEAD), ("min_std", _F)]  # fmt: skip
 
 
+class ObserveLoop(ctypes.Structure):
+    """``observe_loop`` of kernels.c: the training update's observe loop (``fused._Loop``), sizes and pointers."""
+
+    _fields_ = [*((name, _I) for name in ("L", "B", "S", "D", "H", "wants_state")), ("min_std", _F),
+                *((name, _P) for name in OBSERVE_POINTERS)]  # fmt: skip
+
+
 _W = ctypes.POINTER(RSSMWeights)
 #: name -> (argument types, return type)
 SIGNATURES = {
     "rssm_workspace": ((_W, _I, _I), _I),
     "rssm_imagine": ((_W, _I, _I, _I, _P, _I, _P, _I, _P, _P, _I, _I, _P, _I, _P, _I, _I, _P), None),
     "rssm_build": ((), ctypes.c_char_p),
+    "observe_forward": ((ctypes.POINTER(ObserveLoop),), None),
+    "observe_backward": ((ctypes.POINTER(ObserveLoop),), None),
     "fma_peak": ((_I, _P), ctypes.c_uint64),
     "fma_peak_flops_per_iter": ((), _I),
 }

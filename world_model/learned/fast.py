@@ -381,7 +381,7 @@ def block_rows(batch: int, threads: int = 1) -> int:
     return next(r for r in BLOCK_ROWS if busiest(r) <= 1.01 * least)
 
 
-def _blocks16(w: Tensor, groups: int = 1) -> Tensor:
+def blocks16(w: Tensor, groups: int = 1) -> Tensor:
     """``w [K, G n]`` (G column groups of n) -> ``[ceil(n/16), K, G, 16]``: for each 16-column block, the G
     groups' columns side by side, K-major, zero-padded (the layout kernels.c's micro-kernels stream)."""
     K, n = w.shape[0], w.shape[1] // groups
@@ -391,7 +391,7 @@ def _blocks16(w: Tensor, groups: int = 1) -> Tensor:
 
 
 def _bias16(b: Tensor, groups: int = 1) -> Tensor:
-    """``b [G n]`` -> ``[ceil(n/16), G, 16]``, the biases matching ``_blocks16``'s columns."""
+    """``b [G n]`` -> ``[ceil(n/16), G, 16]``, the biases matching ``blocks16``'s columns."""
     n = b.shape[0] // groups
     nb = -(-n // 16)
     return torch.stack([F.pad(g, (0, 16 * nb - n)).reshape(nb, 16) for g in b.split(n)], 1).contiguous()
@@ -417,13 +417,13 @@ def pack_weights(f: FusedRSSM) -> PackedWeights:
     b_ih, b_hh = f.b_ih, f.b_h[: 3 * D]
     gate_bias = torch.cat([b_ih[: 2 * D] + b_hh[: 2 * D], b_ih[2 * D :], b_hh[2 * D :]])  # r, u summed; n's apart
     tensors = {
-        "w_x": _blocks16(torch.cat([f.w_in_z, f.w_in_a])), "b_x": _bias16(f.b_in),
-        "w_gx": _blocks16(f.w_ih, 3), "w_gh": _blocks16(f.w_h[:, : 3 * D], 3), "b_g": _bias16(gate_bias, 4),
-        "w_p1": _blocks16(f.w_h[:, 3 * D :]), "b_p1": _bias16(f.b_h[3 * D :]),
-        "w_p2": _blocks16(f.w_prior, 2), "b_p2": _bias16(f.b_prior, 2),
+        "w_x": blocks16(torch.cat([f.w_in_z, f.w_in_a])), "b_x": _bias16(f.b_in),
+        "w_gx": blocks16(f.w_ih, 3), "w_gh": blocks16(f.w_h[:, : 3 * D], 3), "b_g": _bias16(gate_bias, 4),
+        "w_p1": blocks16(f.w_h[:, 3 * D :]), "b_p1": _bias16(f.b_h[3 * D :]),
+        "w_p2": blocks16(f.w_prior, 2), "b_p2": _bias16(f.b_prior, 2),
     }  # fmt: skip
     # the last layer (one output), when not also the first, is a dot product per row in kernels.c: a plain vector
-    head = [(_blocks16(w) if i == 0 or i < len(f.reward) - 1 else F.pad(w[:, 0], (0, -w.shape[0] % 16)), _bias16(b))
+    head = [(blocks16(w) if i == 0 or i < len(f.reward) - 1 else F.pad(w[:, 0], (0, -w.shape[0] % 16)), _bias16(b))
             for i, (w, b) in enumerate(f.reward)]  # fmt: skip
     n = ckernels.MAX_HEAD
     struct = ckernels.RSSMWeights(

@@ -8,16 +8,23 @@ weight's gradient is one matmul over all B·L rows at the end. The parts that do
 over all steps outside the loop: the prior (through autograd, on the returned deterministic states) and the
 embedding's share of the posterior's first layer. The sums run in another order than autograd's, so results differ
 from an eager run by rounding: a flag, kept with the run.
+
+Where kernels.c's AVX-512 build loads, the whole loop, forward and backward, is one C call each
+(``observe_forward`` / ``observe_backward``): no per-step op dispatch, and the [B]-row matmuls as register tiles
+over packed weights. Elsewhere it runs as torch ops (the same arithmetic, another rounding).
 """
 
 from __future__ import annotations
 
+import ctypes
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from world_model.learned import ckernels
+from world_model.learned.fast import blocks16
 from world_model.learned.rssm import RSSM, Gaussian, LatentState, Observed
 
 
@@ -33,11 +40,21 @@ def supported(model: RSSM) -> str | None:
     return None
 
 
+def loop_kernels(device: torch.device, dtype: torch.dtype) -> ctypes.CDLL | None:
+    """kernels.c's library where the C loop runs: float32 on the CPU, an AVX-512 build (the portable build's
+    tiles were never measured against torch's ops), else None."""
+    if device.type != "cpu" or dtype != torch.float32:
+        return None
+    info = ckernels.build_info()
+    return ckernels.load() if info is not None and info["path"] == "avx512" else None
+
+
 def fused_observe(model: RSSM, embed: Tensor, actions: Tensor, noise: Tensor | None,
-                  state: LatentState | None = None) -> Observed:  # fmt: skip
+                  state: LatentState | None = None, kernels: bool | None = None) -> Observed:  # fmt: skip
     """``model.observe(embed, actions, state, embedded=True, noise=noise)``, the same values up to rounding, with the
     hand-written backward: ``embed [B, L, E]``, ``actions [B, L, A]``, ``noise [L, B, S]`` (``observe_noise``; None
-    filters with the posterior mean)."""
+    filters with the posterior mean). ``kernels``: the loop in C (True: required), in torch ops (False), or in C
+    where it loads (None)."""
     why = supported(model)
     assert why is None, f"fused_observe: {why}"
     B, L = actions.shape[:2]
@@ -57,8 +74,10 @@ def fused_observe(model: RSSM, embed: Tensor, actions: Tensor, noise: Tensor | N
     a_part = F.linear(actions.transpose(0, 1), pre.weight[:, S:], pre.bias)
     e_part = F.linear(embed.transpose(0, 1), first.weight[:, D:], first.bias)
     zeros = torch.zeros(L, B, S, dtype=actions.dtype, device=actions.device)
+    lib = None if kernels is False else loop_kernels(actions.device, actions.dtype)
+    assert lib is not None or not kernels, f"fused_observe: no C loop here ({ckernels.why_not() or 'not AVX-512'})"
     deters, stochs, means, stds = _Loop.apply(
-        a_part, e_part, zeros if noise is None else noise, state.deter, state.stoch, model.min_std,
+        lib, a_part, e_part, zeros if noise is None else noise, state.deter, state.stoch, model.min_std,
         pre.weight, model.gru.weight_ih, model.gru.bias_ih, model.gru.weight_hh, model.gru.bias_hh, first.weight,
         model.post_net[2].weight, model.post_net[2].bias,
     )  # fmt: skip
@@ -78,9 +97,9 @@ class _Loop(torch.autograd.Function):
     ``stds [B, L, S]``."""
 
     @staticmethod
-    def forward(ctx: Any, a_part: Tensor, e_part: Tensor, noise: Tensor, h0: Tensor, z0: Tensor, min_std: float,
-                w1: Tensor, w_ih: Tensor, b_ih: Tensor, w_hh: Tensor, b_hh: Tensor, wq1: Tensor, wq2: Tensor,
-                bq2: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
+    def forward(ctx: Any, lib: ctypes.CDLL | None, a_part: Tensor, e_part: Tensor, noise: Tensor, h0: Tensor,
+                z0: Tensor, min_std: float, w1: Tensor, w_ih: Tensor, b_ih: Tensor, w_hh: Tensor, b_hh: Tensor,
+                wq1: Tensor, wq2: Tensor, bq2: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
         L, B, S = noise.shape
         D = h0.shape[-1]
         H = a_part.shape[-1]
@@ -92,6 +111,18 @@ class _Loop(torch.autograd.Function):
 
         hs, zs = buf(L + 1, B, D), buf(L + 1, B, S)  # row 0: the state before the first step
         hs[0], zs[0] = h0, z0
+        ctx.lib, ctx.min_std = lib, min_std
+        if lib is not None:
+            x, gh, rz, n, hmn, q, o, std = (buf(L, B, k) for k in (H, 3 * D, 2 * D, D, D, H, 2 * S, S))
+            keep = {"f_w1z": blocks16(w1z), "f_wih": blocks16(w_ih_t), "f_whh": blocks16(w_hh_t),
+                    "f_wq1h": blocks16(wq1h), "f_wq2": blocks16(wq2_t), "b_ih": b_ih.contiguous(),
+                    "b_hh": b_hh.contiguous(), "bq2": bq2.contiguous(), "a_part": a_part.contiguous(),
+                    "e_part": e_part.contiguous(), "noise": noise.contiguous(), "hs": hs, "zs": zs, "x": x, "gh": gh,
+                    "rz": rz, "n": n, "hmn": hmn, "q": q, "o": o, "std": std, "scratch": buf(B * 3 * D)}  # fmt: skip
+            lib.observe_forward(ctypes.byref(_struct(keep, L, B, S, D, H, min_std, False)))
+            ctx.save_for_backward(noise, w1, w_ih, w_hh, wq1, wq2, hs, zs, x, gh, rz, n, hmn, q, o)
+            ctx.dims = (L, B, S, D)
+            return hs[1:].transpose(0, 1), zs[1:].transpose(0, 1), o[:, :, :S].transpose(0, 1), std.transpose(0, 1)
         x_pre, x, gh, rz, n, hmn, q_pre, q, o, std = (buf(L, B, k) for k in (H, H, 3 * D, 2 * D, D, D, H, H,
                                                                                 2 * S, S))  # fmt: skip
         for t in range(L):
@@ -108,14 +139,14 @@ class _Loop(torch.autograd.Function):
             torch.addmm(bq2, q[t], wq2_t, out=o[t])
             torch.add(F.softplus(o[t, :, S:]), min_std, out=std[t])
             torch.addcmul(o[t, :, :S], std[t], noise[t], out=zs[t + 1])
-        ctx.save_for_backward(noise, w1, w_ih, w_hh, wq1, wq2, hs, zs, x_pre, x, gh, rz, n, hmn, q, o)
+        ctx.save_for_backward(noise, w1, w_ih, w_hh, wq1, wq2, hs, zs, x, gh, rz, n, hmn, q, o)
         ctx.dims = (L, B, S, D)
         return hs[1:].transpose(0, 1), zs[1:].transpose(0, 1), o[:, :, :S].transpose(0, 1), std.transpose(0, 1)
 
     @staticmethod
     def backward(ctx: Any, d_h: Tensor | None, d_z: Tensor | None, d_m: Tensor | None,
                  d_s: Tensor | None) -> tuple[Tensor | None, ...]:  # fmt: skip
-        noise, w1, w_ih, w_hh, wq1, wq2, hs, zs, x_pre, x, gh, rz, n, hmn, q, o = ctx.saved_tensors
+        noise, w1, w_ih, w_hh, wq1, wq2, hs, zs, x, gh, rz, n, hmn, q, o = ctx.saved_tensors
         L, B, S, D = ctx.dims
         H = x.shape[-1]
         w1z, wq1h = w1[:, :S], wq1[:, :D]
@@ -126,25 +157,34 @@ class _Loop(torch.autograd.Function):
         d_h, d_z, d_m, d_s = upstream(d_h, D), upstream(d_z, S), upstream(d_m, S), upstream(d_s, S)
         d_o, d_qpre, d_gi, d_gh, d_xpre = (noise.new_empty(L, B, k) for k in (2 * S, H, 3 * D, 3 * D, H))
         carry_h, carry_z = noise.new_zeros(B, D), noise.new_zeros(B, S)
-        wants_state = ctx.needs_input_grad[3] or ctx.needs_input_grad[4]
-        for t in reversed(range(L)):
-            dz = d_z[t] + carry_z
-            torch.add(d_m[t], dz, out=d_o[t, :, :S])
-            d_o[t, :, S:] = torch.ops.aten.softplus_backward(torch.addcmul(d_s[t], dz, noise[t]), o[t, :, S:], 1.0,
-                                                              20.0)  # fmt: skip
-            d_qpre[t] = _elu_backward(d_o[t] @ wq2, 1.0, 1.0, 1.0, True, q[t])
-            dh_new = torch.addmm(d_h[t] + carry_h, d_qpre[t], wq1h)
-            r, zg = rz[t, :, :D], rz[t, :, D:]
-            kept = dh_new * zg
-            _tanh_backward(dh_new - kept, n[t], grad_input=d_gi[t, :, 2 * D :])
-            _sigmoid_backward(d_gi[t, :, 2 * D :] * gh[t, :, 2 * D :], r, grad_input=d_gi[t, :, :D])
-            _sigmoid_backward(dh_new * hmn[t], zg, grad_input=d_gi[t, :, D : 2 * D])
-            d_gh[t, :, : 2 * D] = d_gi[t, :, : 2 * D]
-            torch.mul(d_gi[t, :, 2 * D :], r, out=d_gh[t, :, 2 * D :])
-            d_xpre[t] = _elu_backward(d_gi[t] @ w_ih, 1.0, 1.0, 1.0, True, x[t])
-            if t > 0 or wants_state:  # the state before the first step takes a gradient only when it asks for one
-                carry_h = torch.addmm(kept, d_gh[t], w_hh)
-                carry_z = d_xpre[t] @ w1z
+        wants_state = ctx.needs_input_grad[4] or ctx.needs_input_grad[5]
+        if ctx.lib is not None:
+            keep = {"b_wq2": blocks16(wq2), "b_wq1h": blocks16(wq1h), "b_wih": blocks16(w_ih),
+                    "b_whh": blocks16(w_hh), "b_w1z": blocks16(w1z), "noise": noise.contiguous(), "x": x, "gh": gh,
+                    "rz": rz, "n": n, "hmn": hmn, "q": q, "o": o, "d_h": d_h.contiguous(), "d_z": d_z.contiguous(),
+                    "d_m": d_m.contiguous(), "d_s": d_s.contiguous(), "d_o": d_o, "d_qpre": d_qpre, "d_gi": d_gi,
+                    "d_gh": d_gh, "d_xpre": d_xpre, "carry_h": carry_h, "carry_z": carry_z,
+                    "scratch": noise.new_empty(B * max(3 * D, D + S))}  # fmt: skip
+            ctx.lib.observe_backward(ctypes.byref(_struct(keep, L, B, S, D, H, ctx.min_std, wants_state)))
+        else:
+            for t in reversed(range(L)):
+                dz = d_z[t] + carry_z
+                torch.add(d_m[t], dz, out=d_o[t, :, :S])
+                d_o[t, :, S:] = torch.ops.aten.softplus_backward(torch.addcmul(d_s[t], dz, noise[t]), o[t, :, S:], 1.0,
+                                                                  20.0)  # fmt: skip
+                d_qpre[t] = _elu_backward(d_o[t] @ wq2, 1.0, 1.0, 1.0, True, q[t])
+                dh_new = torch.addmm(d_h[t] + carry_h, d_qpre[t], wq1h)
+                r, zg = rz[t, :, :D], rz[t, :, D:]
+                kept = dh_new * zg
+                _tanh_backward(dh_new - kept, n[t], grad_input=d_gi[t, :, 2 * D :])
+                _sigmoid_backward(d_gi[t, :, 2 * D :] * gh[t, :, 2 * D :], r, grad_input=d_gi[t, :, :D])
+                _sigmoid_backward(dh_new * hmn[t], zg, grad_input=d_gi[t, :, D : 2 * D])
+                d_gh[t, :, : 2 * D] = d_gi[t, :, : 2 * D]
+                torch.mul(d_gi[t, :, 2 * D :], r, out=d_gh[t, :, 2 * D :])
+                d_xpre[t] = _elu_backward(d_gi[t] @ w_ih, 1.0, 1.0, 1.0, True, x[t])
+                if t > 0 or wants_state:  # the state before the first step takes a gradient only when it asks for one
+                    carry_h = torch.addmm(kept, d_gh[t], w_hh)
+                    carry_z = d_xpre[t] @ w1z
 
         def rows(v: Tensor) -> Tensor:  # [L, B, k] -> [L·B, k]
             return v.reshape(L * B, -1)
@@ -155,5 +195,15 @@ class _Loop(torch.autograd.Function):
         d_wq1 = torch.zeros_like(wq1)
         d_wq1[:, :D] = d_qpre2.t() @ rows(hs[1:])  # the embedding's share through ``e_part``
         state_grads = (carry_h, carry_z) if wants_state else (None, None)
-        return (d_xpre, d_qpre, None, *state_grads, None, d_w1, d_gi2.t() @ rows(x), d_gi2.sum(0),
+        return (None, d_xpre, d_qpre, None, *state_grads, None, d_w1, d_gi2.t() @ rows(x), d_gi2.sum(0),
                 d_gh2.t() @ rows(hs[:-1]), d_gh2.sum(0), d_wq1, d_o2.t() @ rows(q), d_o2.sum(0))  # fmt: skip
+
+
+def _struct(tensors: dict[str, Tensor], L: int, B: int, S: int, D: int, H: int, min_std: float,
+            wants_state: bool) -> ckernels.ObserveLoop:  # fmt: skip
+    """kernels.c's ``observe_loop`` over ``tensors`` (float32, contiguous; the caller keeps them alive through the
+    call), the fields it lacks NULL."""
+    for k, t in tensors.items():
+        assert t.is_contiguous() and t.dtype == torch.float32, f"{k}: contiguous float32, got {t.dtype} {t.stride()}"
+    ptrs = [tensors[k].data_ptr() if k in tensors else None for k in ckernels.OBSERVE_POINTERS]
+    return ckernels.ObserveLoop(L, B, S, D, H, int(wants_state), min_std, *ptrs)

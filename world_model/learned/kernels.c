@@ -831,3 +831,186 @@ uint64_t fma_peak(int64_t iters, float *out) {
     *out = sum;
     return ticks;
 }
+
+/* ------------------------------------------------------------------------------------------------
+ * The training update's observe loop (world_model/learned/fused.py, ``--fused on``): the filtering recursion
+ * over L steps of B rows, forward and hand-written backward, one call each, so no step pays torch's per-op
+ * dispatch and the small [B]-row matmuls run as register tiles over packed weights instead of library calls
+ * (16-row matmuls are where sgemm is least efficient). What does not feed the recurrence (the weight
+ * gradients, the prior, the embedding's and action's shares) stays in torch, batched over all B·L rows.
+ * Weights are packed as for rssm_imagine ([ceil(N/16)][K][16], zero padding); every sum runs in k order.
+ */
+#if defined(__AVX512F__)
+#define MR_LOOP 8  /* rows per loop micro-tile: 8 x 2 vectors = 16 accumulators */
+#define NV_LOOP 2
+#else
+#define MR_LOOP 2
+#define NV_LOOP 1
+#endif
+
+/* out[r, c0 : c0 + 16 nv] (+)= a[r, :K] @ W for mr rows, W's column blocks w0 (and w1), the columns past N
+ * not stored. */
+static inline __attribute__((always_inline)) void loop_tile(int mr, int nv, int64_t K, const float *restrict a,
+                                                            int64_t lda, const float *restrict w0,
+                                                            const float *restrict w1, int64_t c0, int64_t N,
+                                                            float *restrict out, int64_t ldo, int accumulate) {
+    v16 acc[MR_LOOP][2];
+    for (int r = 0; r < mr; r++)
+        for (int v = 0; v < nv; v++) acc[r][v] = vzero();
+    for (int64_t k = 0; k < K; k++) {
+        v16 b0 = load16(w0 + k * VL), b1 = nv > 1 ? load16(w1 + k * VL) : vzero();
+        for (int r = 0; r < mr; r++) {
+            float s = a[r * lda + k];
+            acc[r][0] = vfma(acc[r][0], s, b0);
+            if (nv > 1) acc[r][1] = vfma(acc[r][1], s, b1);
+        }
+    }
+    for (int v = 0; v < nv; v++) {
+        int64_t c = c0 + v * VL, cols = N - c < VL ? N - c : VL;
+        for (int r = 0; r < mr; r++) {
+            float *o = out + r * ldo + c;
+            if (cols == VL && !accumulate) {
+                store16(o, acc[r][v]);
+                continue;
+            }
+            float t[VL];
+            store16(t, acc[r][v]);
+            for (int64_t i = 0; i < cols; i++) o[i] = accumulate ? o[i] + t[i] : t[i];
+        }
+    }
+}
+
+/* out[:M, :N] = a[:M, :K] @ W (accumulate: out += it); W packed [ceil(N/16)][K][16]. */
+static void loop_matmul(int64_t M, int64_t K, int64_t N, const float *a, int64_t lda, const float *wp, float *out,
+                        int64_t ldo, int accumulate) {
+    int64_t nb = (N + VL - 1) / VL;
+    for (int64_t j = 0; j < nb; j += NV_LOOP) {
+        int two = NV_LOOP > 1 && j + 1 < nb;
+        const float *w0 = wp + j * K * VL, *w1 = wp + (j + 1) * K * VL;
+        for (int64_t m = 0; m < M; m += MR_LOOP) {
+            int64_t left = M - m;
+            const float *am = a + m * lda;
+            float *om = out + m * ldo;
+#define LOOP_TILE(mr)                                                                  \
+    do {                                                                               \
+        if (two) loop_tile(mr, 2, K, am, lda, w0, w1, j * VL, N, om, ldo, accumulate); \
+        else loop_tile(mr, 1, K, am, lda, w0, w1, j * VL, N, om, ldo, accumulate);     \
+    } while (0)
+            switch (left >= MR_LOOP ? MR_LOOP : left) {
+#if MR_LOOP >= 8
+            case 8: LOOP_TILE(8); break;
+            case 7: LOOP_TILE(7); break;
+            case 6: LOOP_TILE(6); break;
+            case 5: LOOP_TILE(5); break;
+            case 4: LOOP_TILE(4); break;
+            case 3: LOOP_TILE(3); break;
+#endif
+            case 2: LOOP_TILE(2); break;
+            default: LOOP_TILE(1); break;
+            }
+#undef LOOP_TILE
+        }
+    }
+}
+
+/* Sizes, weights and buffers of one observe loop (ckernels.ObserveLoop). Time-major buffers [L, B, k] are
+ * contiguous; hs, zs have L + 1 rows of B (row 0: the state before the first step). */
+typedef struct {
+    int64_t L, B, S, D, H, wants_state;
+    float min_std;
+    /* packed weights: forward (x @ W^T) and backward (g @ W) */
+    const float *f_w1z, *f_wih, *f_whh, *f_wq1h, *f_wq2, *b_wq2, *b_wq1h, *b_wih, *b_whh, *b_w1z;
+    const float *b_ih, *b_hh, *bq2;
+    /* forward inputs [L, B, *]: a_part (H), e_part (H), noise (S) */
+    const float *a_part, *e_part, *noise;
+    /* forward outputs, kept for the backward */
+    float *hs, *zs, *x, *gh, *rz, *n, *hmn, *q, *o, *std;
+    /* backward: upstream gradients [L, B, *] (d_h D, d_z S, d_m S, d_s S), outputs d_o (2S), d_qpre (H),
+     * d_gi, d_gh (3D), d_xpre (H), the state's gradients carry_h [B, D], carry_z [B, S]; scratch of
+     * B * max(3D, D + S) floats */
+    const float *d_h, *d_z, *d_m, *d_s;
+    float *d_o, *d_qpre, *d_gi, *d_gh, *d_xpre, *carry_h, *carry_z, *scratch;
+} observe_loop;
+
+void observe_forward(const observe_loop *p) {
+    const int64_t B = p->B, S = p->S, D = p->D, H = p->H, G = 3 * D;
+    float *gi = p->scratch; /* [B, 3D] */
+    for (int64_t t = 0; t < p->L; t++) {
+        const float *h = p->hs + t * B * D, *z = p->zs + t * B * S, *e = p->noise + t * B * S;
+        float *x = p->x + t * B * H, *gh = p->gh + t * B * G, *rz = p->rz + t * B * 2 * D, *n = p->n + t * B * D;
+        float *hmn = p->hmn + t * B * D, *h1 = p->hs + (t + 1) * B * D, *q = p->q + t * B * H;
+        float *o = p->o + t * B * 2 * S, *sd = p->std + t * B * S, *z1 = p->zs + (t + 1) * B * S;
+        memcpy(x, p->a_part + t * B * H, (size_t)(B * H) * sizeof(float));
+        loop_matmul(B, S, H, z, S, p->f_w1z, x, H, 1);
+        for (int64_t i = 0; i < B * H; i++) x[i] = elu_(x[i]);
+        loop_matmul(B, H, G, x, H, p->f_wih, gi, G, 0);
+        loop_matmul(B, D, G, h, D, p->f_whh, gh, G, 0);
+        for (int64_t r = 0; r < B; r++) {
+            float *gir = gi + r * G, *ghr = gh + r * G, *rzr = rz + r * 2 * D;
+            for (int64_t c = 0; c < G; c++) gir[c] += p->b_ih[c], ghr[c] += p->b_hh[c];
+            for (int64_t c = 0; c < 2 * D; c++) rzr[c] = sigmoid_(gir[c] + ghr[c]);
+            for (int64_t c = 0; c < D; c++) {
+                float nv = tanh_(gir[2 * D + c] + rzr[c] * ghr[2 * D + c]), d = h[r * D + c] - nv;
+                n[r * D + c] = nv, hmn[r * D + c] = d, h1[r * D + c] = nv + rzr[D + c] * d;
+            }
+        }
+        memcpy(q, p->e_part + t * B * H, (size_t)(B * H) * sizeof(float));
+        loop_matmul(B, D, H, h1, D, p->f_wq1h, q, H, 1);
+        for (int64_t i = 0; i < B * H; i++) q[i] = elu_(q[i]);
+        loop_matmul(B, H, 2 * S, q, H, p->f_wq2, o, 2 * S, 0);
+        for (int64_t r = 0; r < B; r++) {
+            float *orow = o + r * 2 * S;
+            for (int64_t c = 0; c < 2 * S; c++) orow[c] += p->bq2[c];
+            for (int64_t c = 0; c < S; c++) {
+                float raw = orow[S + c], s = (raw > 20.0f ? raw : softplus_(raw)) + p->min_std; /* torch's threshold */
+                sd[r * S + c] = s, z1[r * S + c] = orow[c] + s * e[r * S + c];
+            }
+        }
+    }
+}
+
+void observe_backward(const observe_loop *p) {
+    const int64_t B = p->B, S = p->S, D = p->D, H = p->H, G = 3 * D;
+    float *dh = p->scratch; /* [B, D] */
+    float *ch = p->carry_h, *cz = p->carry_z;
+    memset(ch, 0, (size_t)(B * D) * sizeof(float));
+    memset(cz, 0, (size_t)(B * S) * sizeof(float));
+    for (int64_t t = p->L - 1; t >= 0; t--) {
+        const float *e = p->noise + t * B * S, *o = p->o + t * B * 2 * S, *q = p->q + t * B * H;
+        const float *x = p->x + t * B * H, *gh = p->gh + t * B * G, *rz = p->rz + t * B * 2 * D;
+        const float *n = p->n + t * B * D, *hmn = p->hmn + t * B * D;
+        float *d_o = p->d_o + t * B * 2 * S, *d_qpre = p->d_qpre + t * B * H, *d_gi = p->d_gi + t * B * G;
+        float *d_gh = p->d_gh + t * B * G, *d_xpre = p->d_xpre + t * B * H;
+        for (int64_t r = 0; r < B; r++)
+            for (int64_t c = 0; c < S; c++) {
+                int64_t i = r * S + c;
+                float zz = p->d_z[t * B * S + i] + cz[i], gs = p->d_s[t * B * S + i] + zz * e[i];
+                float raw = o[r * 2 * S + S + c];
+                d_o[r * 2 * S + c] = p->d_m[t * B * S + i] + zz;
+                d_o[r * 2 * S + S + c] = raw > 20.0f ? gs : gs * sigmoid_(raw); /* softplus' */
+            }
+        loop_matmul(B, 2 * S, H, d_o, 2 * S, p->b_wq2, d_qpre, H, 0);
+        for (int64_t i = 0; i < B * H; i++) d_qpre[i] *= q[i] > 0.0f ? 1.0f : q[i] + 1.0f; /* ELU' from its result */
+        for (int64_t i = 0; i < B * D; i++) dh[i] = p->d_h[t * B * D + i] + ch[i];
+        loop_matmul(B, H, D, d_qpre, H, p->b_wq1h, dh, D, 1);
+        for (int64_t r = 0; r < B; r++) {
+            const float *rr = rz + r * 2 * D, *ghr = gh + r * G;
+            float *dgi = d_gi + r * G, *dgh = d_gh + r * G, *chr = ch + r * D;
+            for (int64_t c = 0; c < D; c++) {
+                float dn = dh[r * D + c], zg = rr[D + c], rg = rr[c], nv = n[r * D + c];
+                float kept = dn * zg, gn = (dn - kept) * (1.0f - nv * nv);
+                dgi[2 * D + c] = gn;
+                dgi[c] = gn * ghr[2 * D + c] * (rg * (1.0f - rg));
+                dgi[D + c] = dn * hmn[r * D + c] * (zg * (1.0f - zg));
+                dgh[c] = dgi[c], dgh[D + c] = dgi[D + c], dgh[2 * D + c] = gn * rg;
+                chr[c] = kept;
+            }
+        }
+        loop_matmul(B, G, H, d_gi, G, p->b_wih, d_xpre, H, 0);
+        for (int64_t i = 0; i < B * H; i++) d_xpre[i] *= x[i] > 0.0f ? 1.0f : x[i] + 1.0f;
+        if (t > 0 || p->wants_state) {
+            loop_matmul(B, G, D, d_gh, G, p->b_whh, ch, D, 1); /* ch held kept */
+            loop_matmul(B, H, S, d_xpre, H, p->b_w1z, cz, S, 0);
+        }
+    }
+}
