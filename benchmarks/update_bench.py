@@ -17,7 +17,8 @@ per-pair ratios of their times, ``versus_preset.flops_ratio`` the ratio of their
 preset's eager update the same way (its FLOPs are the eager update's: the same matmuls); the first compile is
 timed apart (``compile_s``). With ``--fused`` (train_agent's ``--fused on``) the update runs its observe loop with
 the hand-written backward, timed against the eager update the same way (the same matmul FLOPs: its batched weight
-gradients do the same multiply-adds as autograd's per-step ones).
+gradients do the same multiply-adds as autograd's per-step ones); ``fused_loop`` says whether the loop ran in C
+(kernels.c's AVX-512 build) or in torch ops.
 """
 
 from __future__ import annotations
@@ -65,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     from data.store import DatasetError, EpisodeStore
     from world_model.bench import planner_bench as pb
     from world_model.learned import ckernels
+    from world_model.learned.fused import loop_kernels
     from world_model.learned.training import train_step
     from world_model.learned.training_run import new_run
     from world_model.presets import PRESETS
@@ -135,6 +137,8 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "preset": args.preset, "q_heads": args.q_heads, "value_updates": args.value_updates,
         "compile": args.compile, "compile_s": compile_s, "fused": args.fused,
+        "fused_loop": (("c" if loop_kernels(torch.device("cpu"), torch.float32) else "torch") if args.fused
+                       else None),
         "versus_preset": versus, "batch": preset.train.batch, "length": preset.train.length, "task": spec.task,
         "flops_per_update": flops, "flops_by_op": by_op,
         "update_s_median": seconds[len(seconds) // 2], "updates_per_s": 1 / seconds[len(seconds) // 2],
