@@ -118,8 +118,10 @@ def main(argv: list[str] | None = None) -> int:
         plain_flops, plain_ops = counted(plain_update)
         if args.compile:
             flops, by_op = plain_flops, plain_ops
-        elif args.fused:  # the same multiply-adds; FlopCounterMode does see them
+        elif args.fused and loop_kernels(torch.device("cpu"), torch.float32) is None:  # torch ops: counted, the same
             assert abs(flops - plain_flops) <= 1e-2 * plain_flops, (flops, plain_flops)
+        elif args.fused:  # the loop in C, which FlopCounterMode cannot see: the same multiply-adds as eager's
+            flops, by_op = plain_flops, plain_ops
         clock0 = "cpu" if args.threads == 1 else "wall"
         ratios = [a.get(clock0) / b.get(clock0) for a, b in pb.paired(update, plain_update, args.pairs)]
         versus = {"preset_flops_per_update": plain_flops, "flops_ratio": flops / plain_flops,
