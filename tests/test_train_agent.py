@@ -240,12 +240,14 @@ def test_a_trained_model_plans_with_its_loops_budget_unless_told_otherwise(tmp_p
 
 
 def test_the_default_preset_is_attempt_4s_recipe_and_a_resumed_run_keeps_its_own(whole: Path, tmp_path: Path) -> None:
-    """cpu-value (the loop's default) is cpu with attempt 4's flags, and nothing else changed; --resume without
+    """cpu-value (the loop's default) is cpu with attempt 4's flags and the fused update, and nothing else changed;
+    --compile on takes the fused loop away from it; --resume without
     --preset continues a run at the preset it began with (here tiny), not at the new default."""
     import dataclasses
 
     import torch
 
+    from world_model.cli import train_config_from_args
     from world_model.jobs.train_agent import parse_args, run_preset
     from world_model.presets import DEFAULT_PRESET, PRESETS
 
@@ -253,10 +255,12 @@ def test_the_default_preset_is_attempt_4s_recipe_and_a_resumed_run_keeps_its_own
     assert DEFAULT_PRESET == "cpu-value"
     assert new.planner == dataclasses.replace(cpu.planner, horizon=4)
     assert new.model == dataclasses.replace(cpu.model, value=True)
-    assert new.train == dataclasses.replace(cpu.train, free_nats_mode="mean", value_expectile=0.7)
+    assert new.train == dataclasses.replace(cpu.train, free_nats_mode="mean", value_expectile=0.7, fused=True)
     fresh = ["--task", "cartpole-swingup", "--env-steps", "800"]
     assert run_preset(parse_args([*fresh, "--out", str(tmp_path / "new")])) == "cpu-value"
     assert run_preset(parse_args([*fresh, "--out", str(tmp_path / "new"), "--resume"])) == "cpu-value"
+    compiled = train_config_from_args(parse_args([*fresh, "--compile", "on", "--out", str(tmp_path / "c")]), new.train)
+    assert compiled.compile and not compiled.fused
     out = tmp_path / "agent"
     shutil.copytree(whole, out)
     args = [str(a) for a in ARGS]

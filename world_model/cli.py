@@ -206,8 +206,9 @@ TRAIN_FLAGS: tuple[tuple[str, Callable[[str], Any], str], ...] = (
     ("compile", lambda text: one_of("on", "off")(text) == "on", "on: the update's observe loop through "
      "torch.compile (faster after a first compile of minutes; another rounding, so kept with the run; default off)"),
     ("fused", lambda text: one_of("on", "off")(text) == "on", "on: the update's observe loop with a hand-written "
-     "backward, its weight gradients batched over the sequence (faster; another rounding, so kept with the run; "
-     "default off)"),
+     "backward, in C where kernels.c's AVX-512 build loads, its weight gradients batched over the sequence, and "
+     "fused Adam (faster; another rounding, so kept with the run; default: the preset's, on for cpu-value, off "
+     "with --compile on)"),
 )
 
 
@@ -319,6 +320,8 @@ def train_config_from_args(args: argparse.Namespace, config: Any, resumed_from: 
         for name, value in given.items():
             refuse_changed("--" + name.replace("_", "-"), value, getattr(config, name), resumed_from)
         return config
+    if given.get("compile") and "fused" not in given:
+        given["fused"] = False  # the two exclude each other: --compile on takes the loop from a fused preset
     config = dataclasses.replace(config, **given)
     rollout = getattr(config, "value_rollout", 0)
     if rollout and not 0 < rollout < config.length - 1:

@@ -15,7 +15,9 @@
 * ``cpu-value`` (the online loop's default: ``train_agent``, ``api.online_loop``, the sweep's ``train-agent``
   job) — the best recipe measured on the six PlaNet tasks (attempt 4 of ``benchmarks/six-tasks/``): ``cpu`` with
   a value head V(s) at the end of a 4-decision horizon, regressed to the 0.7-expectile of its TD(λ) targets, and
-  the free nats clamped on the batch's mean KL. ``train_model``'s offline fits keep ``cpu``.
+  the free nats clamped on the batch's mean KL; its updates run fused (``TrainConfig.fused``: the same update in
+  another rounding, 3-seed evidence in ``benchmarks/six-tasks/fused/``). ``train_model``'s offline fits keep
+  ``cpu``.
 * ``tiny`` — tests and smoke runs only: H=6, N=20, K=4, I=2; GRU 32, stochastic 8, hidden 32 (one layer),
   conv depth 4; batch 8 × length 20.
 
@@ -78,11 +80,11 @@ def _table() -> dict[str, Preset]:
             model=RSSMConfig(deter=32, stoch=8, hidden=32, layers=1, embed=32, depth=4),
             train=TrainConfig(batch=8, length=20),
         ),
-        # Attempt 4's flags on cpu: --horizon 4 --value on --value-expectile 0.7 --free-nats-mode mean.
+        # Attempt 4's flags on cpu: --horizon 4 --value on --value-expectile 0.7 --free-nats-mode mean; --fused on.
         "cpu-value": Preset(
             planner=replace(cpu_planner, horizon=4),
             model=replace(planet_model, value=True),
-            train=replace(cpu_train, free_nats_mode="mean", value_expectile=0.7),
+            train=replace(cpu_train, free_nats_mode="mean", value_expectile=0.7, fused=True),
         ),
     }
     assert tuple(table) == PRESET_NAMES, f"PRESET_NAMES {PRESET_NAMES} must name the table's {tuple(table)}"
