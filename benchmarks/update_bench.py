@@ -86,6 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     if variant:
         train_config = dataclasses.replace(train_config, compile=args.compile, fused=args.fused)
     run = new_run(model_config, train_config, spec, args.seed, torch.device("cpu"), observations)
+    c_loop = loop_kernels(torch.device("cpu"), torch.float32) is not None  # where --fused runs its loop
     try:
         sampler = SequenceSampler(store, preset.train.batch, preset.train.length, seed=args.seed)
     except ValueError as e:
@@ -118,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
         plain_flops, plain_ops = counted(plain_update)
         if args.compile:
             flops, by_op = plain_flops, plain_ops
-        elif args.fused and loop_kernels(torch.device("cpu"), torch.float32) is None:  # torch ops: counted, the same
+        elif args.fused and not c_loop:  # the loop in torch ops: counted, the same multiply-adds
             assert abs(flops - plain_flops) <= 1e-2 * plain_flops, (flops, plain_flops)
         elif args.fused:  # the loop in C, which FlopCounterMode cannot see: the same multiply-adds as eager's
             flops, by_op = plain_flops, plain_ops
@@ -139,8 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "preset": args.preset, "q_heads": args.q_heads, "value_updates": args.value_updates,
         "compile": args.compile, "compile_s": compile_s, "fused": args.fused,
-        "fused_loop": (("c" if loop_kernels(torch.device("cpu"), torch.float32) else "torch") if args.fused
-                       else None),
+        "fused_loop": ("c" if c_loop else "torch") if args.fused else None,
         "versus_preset": versus, "batch": preset.train.batch, "length": preset.train.length, "task": spec.task,
         "flops_per_update": flops, "flops_by_op": by_op,
         "update_s_median": seconds[len(seconds) // 2], "updates_per_s": 1 / seconds[len(seconds) // 2],

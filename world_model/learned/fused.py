@@ -112,33 +112,30 @@ class _Loop(torch.autograd.Function):
         hs, zs = buf(L + 1, B, D), buf(L + 1, B, S)  # row 0: the state before the first step
         hs[0], zs[0] = h0, z0
         ctx.lib, ctx.min_std = lib, min_std
+        x, gh, rz, n, hmn, q, o, std = (buf(L, B, k) for k in (H, 3 * D, 2 * D, D, D, H, 2 * S, S))
         if lib is not None:
-            x, gh, rz, n, hmn, q, o, std = (buf(L, B, k) for k in (H, 3 * D, 2 * D, D, D, H, 2 * S, S))
             keep = {"f_w1z": blocks16(w1z), "f_wih": blocks16(w_ih_t), "f_whh": blocks16(w_hh_t),
                     "f_wq1h": blocks16(wq1h), "f_wq2": blocks16(wq2_t), "b_ih": b_ih.contiguous(),
                     "b_hh": b_hh.contiguous(), "bq2": bq2.contiguous(), "a_part": a_part.contiguous(),
                     "e_part": e_part.contiguous(), "noise": noise.contiguous(), "hs": hs, "zs": zs, "x": x, "gh": gh,
                     "rz": rz, "n": n, "hmn": hmn, "q": q, "o": o, "std": std, "scratch": buf(B * 3 * D)}  # fmt: skip
             lib.observe_forward(ctypes.byref(_struct(keep, L, B, S, D, H, min_std, False)))
-            ctx.save_for_backward(noise, w1, w_ih, w_hh, wq1, wq2, hs, zs, x, gh, rz, n, hmn, q, o)
-            ctx.dims = (L, B, S, D)
-            return hs[1:].transpose(0, 1), zs[1:].transpose(0, 1), o[:, :, :S].transpose(0, 1), std.transpose(0, 1)
-        x_pre, x, gh, rz, n, hmn, q_pre, q, o, std = (buf(L, B, k) for k in (H, H, 3 * D, 2 * D, D, D, H, H,
-                                                                                2 * S, S))  # fmt: skip
-        for t in range(L):
-            torch.addmm(a_part[t], zs[t], w1z, out=x_pre[t])
-            x[t] = F.elu(x_pre[t])
-            gi = torch.addmm(b_ih, x[t], w_ih_t)
-            torch.addmm(b_hh, hs[t], w_hh_t, out=gh[t])
-            torch.sigmoid(gi[:, : 2 * D] + gh[t, :, : 2 * D], out=rz[t])
-            torch.tanh(torch.addcmul(gi[:, 2 * D :], rz[t, :, :D], gh[t, :, 2 * D :]), out=n[t])
-            torch.sub(hs[t], n[t], out=hmn[t])
-            torch.addcmul(n[t], rz[t, :, D:], hmn[t], out=hs[t + 1])
-            torch.addmm(e_part[t], hs[t + 1], wq1h, out=q_pre[t])
-            q[t] = F.elu(q_pre[t])
-            torch.addmm(bq2, q[t], wq2_t, out=o[t])
-            torch.add(F.softplus(o[t, :, S:]), min_std, out=std[t])
-            torch.addcmul(o[t, :, :S], std[t], noise[t], out=zs[t + 1])
+        else:
+            x_pre, q_pre = buf(L, B, H), buf(L, B, H)
+            for t in range(L):
+                torch.addmm(a_part[t], zs[t], w1z, out=x_pre[t])
+                x[t] = F.elu(x_pre[t])
+                gi = torch.addmm(b_ih, x[t], w_ih_t)
+                torch.addmm(b_hh, hs[t], w_hh_t, out=gh[t])
+                torch.sigmoid(gi[:, : 2 * D] + gh[t, :, : 2 * D], out=rz[t])
+                torch.tanh(torch.addcmul(gi[:, 2 * D :], rz[t, :, :D], gh[t, :, 2 * D :]), out=n[t])
+                torch.sub(hs[t], n[t], out=hmn[t])
+                torch.addcmul(n[t], rz[t, :, D:], hmn[t], out=hs[t + 1])
+                torch.addmm(e_part[t], hs[t + 1], wq1h, out=q_pre[t])
+                q[t] = F.elu(q_pre[t])
+                torch.addmm(bq2, q[t], wq2_t, out=o[t])
+                torch.add(F.softplus(o[t, :, S:]), min_std, out=std[t])
+                torch.addcmul(o[t, :, :S], std[t], noise[t], out=zs[t + 1])
         ctx.save_for_backward(noise, w1, w_ih, w_hh, wq1, wq2, hs, zs, x, gh, rz, n, hmn, q, o)
         ctx.dims = (L, B, S, D)
         return hs[1:].transpose(0, 1), zs[1:].transpose(0, 1), o[:, :, :S].transpose(0, 1), std.transpose(0, 1)
