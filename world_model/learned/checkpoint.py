@@ -29,6 +29,7 @@ import torch
 
 from data import atomic
 from data.spec import TaskSpec
+from world_model.learned.adam import Adam
 from world_model.learned.rssm import RSSM, RSSMConfig
 from world_model.learned.training import TrainConfig
 
@@ -77,7 +78,7 @@ def save_checkpoint(
     *,
     step: int = 0,
     train_config: TrainConfig | None = None,
-    optimizer: torch.optim.Optimizer | None = None,
+    optimizer: Adam | None = None,
     rng: dict[str, Any] | None = None,
     extra: dict[str, Any] | None = None,
 ) -> Path:

@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from world_model.learned.adam import Adam, FusedAdam
 from world_model.learned.critic import polyak, random_pair_min, two_hot_loss, two_hot_value
 from world_model.learned.rssm import RSSM, Gaussian, LatentState, kl_divergence
 
@@ -514,34 +515,26 @@ def detach_gaussian(g: Gaussian) -> Gaussian:
     return Gaussian(g.mean.detach(), g.std.detach())
 
 
-def make_adam(model: RSSM, config: TrainConfig) -> torch.optim.Adam:
+def make_adam(model: RSSM, config: TrainConfig) -> Adam:
     """Adam over every parameter at ``lr``; with an actor head, its parameters in a second group at ``actor_lr``.
-    With ``fused``, torch's fused Adam kernel (one pass over each parameter instead of several ops)."""
-    kw: dict[str, Any] = {"lr": config.lr, "eps": config.eps, **({"fused": True} if config.fused else {})}
+    With ``fused``, torch's fused Adam kernel (one pass over each parameter instead of several ops) through
+    ``FusedAdam``, which steps bit for bit as ``torch.optim.Adam(fused=True)`` does."""
     if model.v_target is not None:  # not the V target
-        opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], **kw)
+        groups: list[dict[str, Any]] = [{"params": [p for p in model.parameters() if p.requires_grad]}]
     elif model.actor_head is None:
-        opt = torch.optim.Adam(model.parameters(), **kw)
+        groups = [{"params": list(model.parameters())}]
     else:
         actor = {id(p) for p in model.actor_head.parameters()}
         rest = [p for p in model.parameters() if p.requires_grad and id(p) not in actor]  # not the Q target
-        opt = torch.optim.Adam([{"params": rest}, {"params": list(model.actor_head.parameters()),
-                                                    "lr": config.actor_lr}], **kw)  # fmt: skip
+        groups = [{"params": rest}, {"params": list(model.actor_head.parameters()), "lr": config.actor_lr}]
     if config.fused:
-        opt.register_step_post_hook(_bump_versions)
-    return opt
-
-
-def _bump_versions(optimizer: torch.optim.Optimizer, args: Any, kwargs: Any) -> None:
-    """Mark every parameter as changed. The fused kernel writes the parameters without bumping their version
-    counters, and the planner's cache of rearranged weights (``fast.fused_weights``) is keyed on those counters:
-    without this it would keep planning with the weights of the first update."""
-    torch.autograd.graph.increment_version([p for g in optimizer.param_groups for p in g["params"]])
+        return FusedAdam(groups, lr=config.lr, eps=config.eps)
+    return torch.optim.Adam(groups, lr=config.lr, eps=config.eps)
 
 
 def train_step(
     model: RSSM,
-    optimizer: torch.optim.Optimizer,
+    optimizer: Adam,
     batch: Mapping[str, Any],
     config: TrainConfig,
     generator: torch.Generator | None = None,
@@ -579,7 +572,7 @@ def _step_target(model: RSSM, config: TrainConfig) -> None:
         polyak(model.q_target, model.q_ensemble, config.q_tau)
 
 
-def value_update(model: RSSM, optimizer: torch.optim.Optimizer, states: LatentState, action: Tensor, reward: Tensor,
+def value_update(model: RSSM, optimizer: Adam, states: LatentState, action: Tensor, reward: Tensor,
                  config: TrainConfig, generator: torch.Generator | None = None, ends: Ends | None = None) -> bool:
     """One update of the value heads alone on the detached filtered states ``[B, L]``, then their target's Polyak
     step: the Q heads and the actor (``q_losses``), the V ensemble (``v_ensemble_loss``), or the value head of a model
@@ -599,7 +592,7 @@ def value_update(model: RSSM, optimizer: torch.optim.Optimizer, states: LatentSt
     return ok
 
 
-def _apply(model: RSSM, optimizer: torch.optim.Optimizer, loss: Tensor, parts: dict[str, Tensor], config: TrainConfig,
+def _apply(model: RSSM, optimizer: Adam, loss: Tensor, parts: dict[str, Tensor], config: TrainConfig,
            clipped: list[torch.nn.Parameter]) -> tuple[dict[str, float], bool]:  # fmt: skip
     """Backpropagate ``loss`` (and ``parts["actor_loss"]`` into the actor head alone), clip, and step when every
     part and gradient norm is finite; the parts as floats with ``grad_norm`` (of ``clipped``)."""
@@ -756,7 +749,7 @@ class TrainResult:
 
 def train(
     model: RSSM,
-    optimizer: torch.optim.Optimizer,
+    optimizer: Adam,
     batches: Iterator[Mapping[str, Any]],
     config: TrainConfig,
     *,

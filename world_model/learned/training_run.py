@@ -18,6 +18,7 @@ import torch
 
 from data.spec import TaskSpec
 from world_model.cli import seed_globals
+from world_model.learned.adam import Adam
 from world_model.learned.checkpoint import build_model, restore_rng
 from world_model.learned.rssm import RSSM, RSSMConfig
 from world_model.learned.training import TrainConfig, make_adam, observation_stats, train_config_from_dict
@@ -30,7 +31,7 @@ class TrainingRun:
     model: RSSM
     model_config: RSSMConfig
     config: TrainConfig
-    optimizer: torch.optim.Adam
+    optimizer: Adam
     generator: torch.Generator
     """The batch generator (its state is checkpointed as ``train``)."""
     step: int
