@@ -7,8 +7,9 @@
 #
 # OUT/ROW/results.json per row (run_mpc.py), OUT/diagnosis.json, OUT/summary.json (both in one); rows already
 # done are skipped.
-#   value-on    the loop's own evaluation setting (CEM with the budget the model was trained with, e.g. the cpu
-#               preset's N=100 K=10 I=4 H=12; the value head when there is one)
+#   value-on    CEM at the cpu preset's budget, N=100 K=10 I=4 H=12, with the value head when there is one: the
+#               loop's own setting for a model trained at --preset cpu; a cpu-value model's loop plans at H=4,
+#               so for it the h4 row is the loop's setting and this row is H=12
 #   value-off   the imagined rewards alone (models with a value head only)
 #   h4          H=4: the value does the work beyond 4 decisions
 #   icem-400    iCEM at CEM's 400 evaluations per decision (135 + 108 + 86 + 69)
