@@ -16,9 +16,10 @@ from typing import Any
 import torch
 from torch import Tensor
 
-# The options of each group, as torch.optim.Adam(fused=True) writes them into its state_dict.
-_OPTIONS = {"betas": (0.9, 0.999), "weight_decay": 0, "amsgrad": False, "maximize": False, "foreach": None,
-            "capturable": False, "differentiable": False, "fused": True, "decoupled_weight_decay": False}  # fmt: skip
+# The fixed options of each group, as torch.optim.Adam(fused=True) writes them into its state_dict (lr, betas and
+# eps come from the constructor).
+_OPTIONS = {"weight_decay": 0, "amsgrad": False, "maximize": False, "foreach": None, "capturable": False,
+            "differentiable": False, "fused": True, "decoupled_weight_decay": False}  # fmt: skip
 
 
 class FusedAdam:
@@ -35,7 +36,7 @@ class FusedAdam:
             for p in ps:
                 if not (isinstance(p, Tensor) and p.is_floating_point()):
                     raise ValueError(f"FusedAdam takes floating-point parameters, got {type(p).__name__}")
-            self.param_groups.append({**_OPTIONS, "lr": g.get("lr", lr), "eps": eps, "betas": betas, "params": ps})
+            self.param_groups.append({"lr": g.get("lr", lr), "betas": betas, "eps": eps, **_OPTIONS, "params": ps})
         seen = [id(p) for g in self.param_groups for p in g["params"]]
         if len(set(seen)) != len(seen):
             raise ValueError("FusedAdam: a parameter appears in more than one group")
