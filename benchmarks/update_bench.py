@@ -18,7 +18,8 @@ preset's eager update the same way (its FLOPs are the eager update's: the same m
 timed apart (``compile_s``). With ``--fused`` (train_agent's ``--fused on``) the update runs its observe loop with
 the hand-written backward, timed against the eager update the same way (the same matmul FLOPs: its batched weight
 gradients do the same multiply-adds as autograd's per-step ones); ``fused_loop`` says whether the loop ran in C
-(kernels.c's AVX-512 build) or in torch ops.
+(kernels.c's AVX-512 build) or in torch ops. With ``--bf16`` (train_agent's ``--bf16 on``) it is the fused update
+with the world model's matmuls in bfloat16, timed the same way, its FLOPs counted as the eager update's.
 """
 
 from __future__ import annotations
@@ -49,10 +50,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--compile", action="store_true", help="the update with its observe loop compiled, against eager")
     p.add_argument("--fused", action="store_true", help="the update with the hand-written observe backward, against "
                    "eager")
+    p.add_argument("--bf16", action="store_true", help="the fused update with its matmuls in bfloat16 (train_agent's "
+                   "--bf16 on), against eager")
     args = p.parse_args(argv)
-    variant = "--compile" if args.compile else "--fused" if args.fused else None
-    if args.compile and args.fused:
-        raise _cli.UsageError("--compile and --fused each time one variant against eager: choose one")
+    if sum((args.compile, args.fused, args.bf16)) > 1:
+        raise _cli.UsageError("--compile, --fused and --bf16 each time one variant against eager: choose one")
+    variant = "--compile" if args.compile else "--fused" if args.fused else "--bf16" if args.bf16 else None
+    args.fused = args.fused or args.bf16  # --bf16 is the fused update with bfloat16 matmuls
     if variant and args.q_heads:
         raise _cli.UsageError(f"{variant} times the preset's update against eager: drop --q-heads")
     if args.value_updates != 1 and not args.q_heads:
@@ -84,7 +88,12 @@ def main(argv: list[str] | None = None) -> int:
         model_config = dataclasses.replace(model_config, q_heads=args.q_heads, actor=True, value=False)
         train_config = dataclasses.replace(train_config, value_updates=args.value_updates)
     if variant:
-        train_config = dataclasses.replace(train_config, compile=args.compile, fused=args.fused)
+        train_config = dataclasses.replace(train_config, compile=args.compile, fused=args.fused, bf16=args.bf16)
+    if args.bf16:
+        try:
+            _cli.check_bf16(train_config)
+        except _cli.UsageError as e:
+            raise _cli.UsageError(f"--bf16: {e}") from None
     run = new_run(model_config, train_config, spec, args.seed, torch.device("cpu"), observations)
     c_loop = loop_kernels(torch.device("cpu"), torch.float32) is not None  # where --fused runs its loop
     try:
@@ -139,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     seconds = sorted(a.get(clock) for a, _ in fma_pairs + sgemm_pairs)
     result = {
         "preset": args.preset, "q_heads": args.q_heads, "value_updates": args.value_updates,
-        "compile": args.compile, "compile_s": compile_s, "fused": args.fused,
+        "compile": args.compile, "compile_s": compile_s, "fused": args.fused, "bf16": args.bf16,
         "fused_loop": ("c" if c_loop else "torch") if args.fused else None,
         "versus_preset": versus, "batch": preset.train.batch, "length": preset.train.length, "task": spec.task,
         "flops_per_update": flops, "flops_by_op": by_op,
@@ -163,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.compile:
         print(f"compiled: {versus['time_ratio']:.3f}x the eager update's time (first compile {compile_s:.0f} s)")
     elif args.fused:
-        print(f"fused: {versus['time_ratio']:.3f}x the eager update's time")
+        print(f"{'bf16' if args.bf16 else 'fused'}: {versus['time_ratio']:.3f}x the eager update's time")
     elif versus is not None:
         print(f"with {args.q_heads} Q heads and {args.value_updates} value update(s): {versus['time_ratio']:.3f}x the "
               f"preset's update time, {versus['flops_ratio']:.3f}x its FLOPs")

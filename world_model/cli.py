@@ -209,6 +209,9 @@ TRAIN_FLAGS: tuple[tuple[str, Callable[[str], Any], str], ...] = (
      "backward, in C where kernels.c's AVX-512 build loads, its weight gradients batched over the sequence, and "
      "fused Adam (faster; another rounding, so kept with the run; default: the preset's, on for cpu-value, off "
      "with --compile on)"),
+    ("bf16", lambda text: one_of("on", "off")(text) == "on", "on: with the fused update, the world model's batched "
+     "matmuls in bfloat16 with float32 sums, where the CPU has AVX512_BF16 (faster; another rounding, so kept with "
+     "the run; default off)"),
 )
 
 
@@ -219,7 +222,7 @@ def add_train_config_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("training (default: the preset's)")
     for name, kind, text in TRAIN_FLAGS:
         g.add_argument("--" + name.replace("_", "-"), type=kind, default=None, help=text,
-                       metavar="{on,off}" if name in ("compile", "fused") else None)
+                       metavar="{on,off}" if name in ("compile", "fused", "bf16") else None)
     g.add_argument("--value", choices=("on", "off"), default=None,
                    help="a value head, learned by TD(lambda) and added at the planning horizon's end")
     g.add_argument("--actor", choices=("on", "off"), default=None,
@@ -323,11 +326,24 @@ def train_config_from_args(args: argparse.Namespace, config: Any, resumed_from: 
     if given.get("compile") and "fused" not in given:
         given["fused"] = False  # the two exclude each other: --compile on takes the loop from a fused preset
     config = dataclasses.replace(config, **given)
+    if getattr(config, "bf16", False):
+        check_bf16(config)
     rollout = getattr(config, "value_rollout", 0)
     if rollout and not 0 < rollout < config.length - 1:
         raise UsageError(f"--value-rollout {rollout}: sequences of --length {config.length} allow 1 to "
                          f"{config.length - 2}")
     return config
+
+
+def check_bf16(config: Any) -> None:
+    """``--bf16 on`` runs in the fused update, on a CPU whose bfloat16 dot products are native (AVX512_BF16):
+    elsewhere torch emulates them, slower than float32."""
+    if not config.fused:
+        raise UsageError("--bf16 on runs in the fused update: add --fused on (or drop --compile on)")
+    from world_model.learned.ckernels import simd_flags
+
+    if "avx512_bf16" not in simd_flags():
+        raise UsageError(f"--bf16 on needs a CPU with AVX512_BF16; this one has {' '.join(simd_flags()) or 'none'}")
 
 
 def refuse_changed(flag: str, given: object, saved: object, run: Path) -> None:

@@ -16,6 +16,7 @@ over packed weights. Elsewhere it runs as torch ops (the same arithmetic, anothe
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 from typing import Any
 
@@ -49,12 +50,13 @@ def loop_kernels(device: torch.device, dtype: torch.dtype) -> ctypes.CDLL | None
     return ckernels.load() if info is not None and info["path"] == "avx512" else None
 
 
-def fused_observe(model: RSSM, embed: Tensor, actions: Tensor, noise: Tensor | None,
-                  state: LatentState | None = None, kernels: bool | None = None) -> Observed:  # fmt: skip
+def fused_observe(model: RSSM, embed: Tensor, actions: Tensor, noise: Tensor | None, state: LatentState | None = None,
+                  kernels: bool | None = None, bf16: bool = False) -> Observed:  # fmt: skip
     """``model.observe(embed, actions, state, embedded=True, noise=noise)``, the same values up to rounding, with the
     hand-written backward: ``embed [B, L, E]``, ``actions [B, L, A]``, ``noise [L, B, S]`` (``observe_noise``; None
     filters with the posterior mean). ``kernels``: the loop in C (True: required), in torch ops (False), or in C
-    where it loads (None)."""
+    where it loads (None). ``bf16``: the batched matmuls outside the recurrence (its inputs' shares, the prior,
+    the weight gradients) in bfloat16 with float32 accumulation; the recurrence stays float32."""
     why = supported(model)
     assert why is None, f"fused_observe: {why}"
     B, L = actions.shape[:2]
@@ -71,19 +73,25 @@ def fused_observe(model: RSSM, embed: Tensor, actions: Tensor, noise: Tensor | N
     first, pre = model.post_net[0], model.pre_gru[0]
     # What does not depend on the carried state, for all steps at once ([L, B, H]): the action's share of the
     # transition's first layer and the embedding's share of the posterior's.
-    a_part = F.linear(actions.transpose(0, 1), pre.weight[:, S:], pre.bias)
-    e_part = F.linear(embed.transpose(0, 1), first.weight[:, D:], first.bias)
+    with _autocast(bf16, actions.device):
+        a_part = F.linear(actions.transpose(0, 1), pre.weight[:, S:], pre.bias).float()
+        e_part = F.linear(embed.transpose(0, 1), first.weight[:, D:], first.bias).float()
     zeros = torch.zeros(L, B, S, dtype=actions.dtype, device=actions.device)
     lib = None if kernels is False else loop_kernels(actions.device, actions.dtype)
     assert lib is not None or not kernels, f"fused_observe: no C loop here ({ckernels.why_not() or 'not AVX-512'})"
     deters, stochs, means, stds = _Loop.apply(
-        lib, a_part, e_part, zeros if noise is None else noise, state.deter, state.stoch, model.min_std,
+        lib, bf16, a_part, e_part, zeros if noise is None else noise, state.deter, state.stoch, model.min_std,
         pre.weight, model.gru.weight_ih, model.gru.bias_ih, model.gru.weight_hh, model.gru.bias_hh, first.weight,
         model.post_net[2].weight, model.post_net[2].bias,
     )  # fmt: skip
-    prior = model._gaussian(model.prior_net(deters))
+    with _autocast(bf16, actions.device):
+        prior = model._gaussian(model.prior_net(deters).float())
     return Observed(states=LatentState(deters, stochs), posterior=Gaussian(means, stds), prior=prior,
                     last=LatentState(deters[:, -1], stochs[:, -1]))  # fmt: skip
+
+
+def _autocast(bf16: bool, device: torch.device) -> contextlib.AbstractContextManager[Any]:
+    return torch.autocast(device.type, dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
 
 
 _elu_backward = torch.ops.aten.elu_backward  # (grad, alpha, scale, input_scale, is_result, result): autograd's own
@@ -97,9 +105,10 @@ class _Loop(torch.autograd.Function):
     ``stds [B, L, S]``."""
 
     @staticmethod
-    def forward(ctx: Any, lib: ctypes.CDLL | None, a_part: Tensor, e_part: Tensor, noise: Tensor, h0: Tensor,
-                z0: Tensor, min_std: float, w1: Tensor, w_ih: Tensor, b_ih: Tensor, w_hh: Tensor, b_hh: Tensor,
-                wq1: Tensor, wq2: Tensor, bq2: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
+    def forward(ctx: Any, lib: ctypes.CDLL | None, bf16: bool, a_part: Tensor, e_part: Tensor, noise: Tensor,
+                h0: Tensor, z0: Tensor, min_std: float, w1: Tensor, w_ih: Tensor, b_ih: Tensor, w_hh: Tensor,
+                b_hh: Tensor, wq1: Tensor, wq2: Tensor,
+                bq2: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
         L, B, S = noise.shape
         D = h0.shape[-1]
         H = a_part.shape[-1]
@@ -111,7 +120,7 @@ class _Loop(torch.autograd.Function):
 
         hs, zs = buf(L + 1, B, D), buf(L + 1, B, S)  # row 0: the state before the first step
         hs[0], zs[0] = h0, z0
-        ctx.lib, ctx.min_std = lib, min_std
+        ctx.lib, ctx.min_std, ctx.bf16 = lib, min_std, bf16
         x, gh, rz, n, hmn, q, o, std = (buf(L, B, k) for k in (H, 3 * D, 2 * D, D, D, H, 2 * S, S))
         if lib is not None:
             keep = {"f_w1z": blocks16(w1z), "f_wih": blocks16(w_ih_t), "f_whh": blocks16(w_hh_t),
@@ -183,17 +192,21 @@ class _Loop(torch.autograd.Function):
                     carry_h = torch.addmm(kept, d_gh[t], w_hh)
                     carry_z = d_xpre[t] @ w1z
 
+        low = torch.bfloat16 if ctx.bf16 else noise.dtype
+
         def rows(v: Tensor) -> Tensor:  # [L, B, k] -> [L·B, k]
             return v.reshape(L * B, -1)
 
-        d_o2, d_qpre2, d_gi2, d_gh2, d_xpre2 = (rows(v) for v in (d_o, d_qpre, d_gi, d_gh, d_xpre))
+        def grad(d: Tensor, v: Tensor) -> Tensor:  # a weight's gradient [out, in] over all L·B rows
+            return (rows(d).t().to(low) @ rows(v).to(low)).to(noise.dtype)
+
         d_w1 = torch.zeros_like(w1)
-        d_w1[:, :S] = d_xpre2.t() @ rows(zs[:-1])  # the action's share takes its gradient through ``a_part``
+        d_w1[:, :S] = grad(d_xpre, zs[:-1])  # the action's share takes its gradient through ``a_part``
         d_wq1 = torch.zeros_like(wq1)
-        d_wq1[:, :D] = d_qpre2.t() @ rows(hs[1:])  # the embedding's share through ``e_part``
+        d_wq1[:, :D] = grad(d_qpre, hs[1:])  # the embedding's share through ``e_part``
         state_grads = (carry_h, carry_z) if wants_state else (None, None)
-        return (None, d_xpre, d_qpre, None, *state_grads, None, d_w1, d_gi2.t() @ rows(x), d_gi2.sum(0),
-                d_gh2.t() @ rows(hs[:-1]), d_gh2.sum(0), d_wq1, d_o2.t() @ rows(q), d_o2.sum(0))  # fmt: skip
+        return (None, None, d_xpre, d_qpre, None, *state_grads, None, d_w1, grad(d_gi, x), rows(d_gi).sum(0),
+                grad(d_gh, hs[:-1]), rows(d_gh).sum(0), d_wq1, grad(d_o, q), rows(d_o).sum(0))  # fmt: skip
 
 
 def _struct(tensors: dict[str, Tensor], L: int, B: int, S: int, D: int, H: int, min_std: float,

@@ -11,6 +11,7 @@ Named settings (``planet``, ``cpu``, ``tiny``) are in ``world_model.presets``.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -114,6 +115,10 @@ class TrainConfig:
     """Run the update's observe loop with a hand-written backward (``world_model.learned.fused``) and Adam with its
     fused kernel: the same random numbers, another rounding (the weight gradients' sums run over the whole sequence at
     once), so off by default; a run keeps it. Not with ``compile``."""
+    bf16: bool = False
+    """With ``fused``: the world model's batched matmuls (encoder, prior, decoder, reward head, the observe loop's
+    inputs and weight gradients) in bfloat16 with float32 accumulation (``torch.autocast``); the recurrence, the
+    losses, the value heads and Adam stay float32. Another rounding, so off by default; a run keeps it."""
     on_nonfinite: str = "stop"
     """A non-finite loss or gradient: ``stop`` (raise, keep the last checkpoint) or ``skip`` the batch."""
 
@@ -200,6 +205,12 @@ def elbo(
     return loss, parts
 
 
+def low_precision(config: TrainConfig, device: torch.device) -> contextlib.AbstractContextManager[Any]:
+    """Where ``config.bf16`` asks for it, autocast to bfloat16 (the matmuls; torch keeps its float32 ops float32),
+    else nothing."""
+    return torch.autocast(device.type, dtype=torch.bfloat16) if config.bf16 else contextlib.nullcontext()
+
+
 def elbo_and_states(model: RSSM, obs: Tensor, action: Tensor, reward: Tensor, config: TrainConfig,
                     generator: torch.Generator | None = None, sample: bool = True, ends: Ends | None = None,
                     ) -> tuple[Tensor, dict[str, Tensor], LatentState]:  # fmt: skip
@@ -209,6 +220,8 @@ def elbo_and_states(model: RSSM, obs: Tensor, action: Tensor, reward: Tensor, co
     x = model.preprocess(obs, generator, dequantize=sample)
     if config.compile and config.fused:
         raise ValueError("compile and fused are two ways to run the observe loop: choose one")
+    if config.bf16 and not config.fused:
+        raise ValueError("bf16 runs in the fused update: set fused too")
     if config.compile:
         from world_model.learned.compiled import compiled_observe
 
@@ -216,19 +229,23 @@ def elbo_and_states(model: RSSM, obs: Tensor, action: Tensor, reward: Tensor, co
     elif config.fused:
         from world_model.learned.fused import fused_observe
 
-        out = fused_observe(model, model.encoder(x), action, model.observe_noise(action, sample, generator))
+        with low_precision(config, x.device):
+            embed = model.encoder(x).float()
+        out = fused_observe(model, embed, action, model.observe_noise(action, sample, generator), bf16=config.bf16)
     else:
         out = model.observe(model.encoder(x), action, embedded=True, sample=sample, generator=generator)
-    recon = model.decoder(out.states.features())
+    with low_precision(config, x.device):
+        recon = model.decoder(out.states.features()).float()
+        predicted_reward = model.reward(out.states).float()
     if ends is None:  # kept as written: runs without a continuation head stay bit for bit the same
         obs_nll = 0.5 * (recon - x).pow(2).flatten(2).sum(-1).mean()
-        reward_nll = 0.5 * (model.reward(out.states) - reward).pow(2).mean()
+        reward_nll = 0.5 * (predicted_reward - reward).pow(2).mean()
         kl = kl_divergence(out.posterior, out.prior).mean()
         kl_loss = kl_term(out.posterior, out.prior, config)
     else:
         m = ends.mask
         obs_nll = _mean(0.5 * (recon - x).pow(2).flatten(2).sum(-1), m)
-        reward_nll = _mean(0.5 * (model.reward(out.states) - reward).pow(2), m)
+        reward_nll = _mean(0.5 * (predicted_reward - reward).pow(2), m)
         kl = _mean(kl_divergence(out.posterior, out.prior), m)
         kl_loss = kl_term(out.posterior, out.prior, config, m)
     loss = obs_nll + config.reward_scale * reward_nll + config.kl_scale * kl_loss
