@@ -69,6 +69,29 @@ def one_line_error(run: subprocess.CompletedProcess, code: int, script: str | No
     return lines[0]
 
 
+def train_flag_is_kept(data: Path, tmp_path: Path, flags: list[str], key: str) -> None:
+    """A train_model run with ``flags`` (the last pair ``--NAME on``) keeps ``train_config[key]`` in its checkpoint,
+    refuses ``--NAME off`` on ``--resume``, and resumes bit for bit what one uninterrupted run computes."""
+    import torch
+
+    flag = flags[-2]
+    out = tmp_path / "run"
+    common = ["--data", data, "--out", out, "--preset", "tiny", "--rerun", "off", "--threads", "1"]
+    r = run_script("train_model", *common, "--steps", 3, *flags)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert torch.load(out / "latest.pt", weights_only=False)["train_config"][key] is True
+    refused = run_script("train_model", *common, "--steps", 5, flag, "off", "--resume")
+    assert f"{flag} False differs from the run" in one_line_error(refused, 2, "train_model")
+    resumed = run_script("train_model", *common, "--steps", 5, "--resume")
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    straight = tmp_path / "straight"
+    r = run_script("train_model", *[straight if x == out else x for x in common], "--steps", 5, *flags)
+    assert r.returncode == 0, r.stderr[-2000:]
+    a, b = (torch.load(d / "latest.pt", weights_only=False) for d in (out, straight))
+    for k, v in a["model"].items():  # resumed = uninterrupted, bit for bit (Adam's state included)
+        assert torch.equal(v, b["model"][k]), k
+
+
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """4 random cartpole-swingup episodes of 160 env steps (20 decisions each), collected by the script."""

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import HANG_S, one_line_error, run_script
+from conftest import HANG_S, one_line_error, run_script, train_flag_is_kept
 from test_fused import CONFIG, batch, model
 
 from world_model.cli import UsageError, check_bf16
@@ -73,25 +73,12 @@ def test_refused_on_a_cpu_without_native_bf16(monkeypatch: pytest.MonkeyPatch) -
 
 @needs_native
 def test_the_flag_is_kept_with_the_run(tiny_dataset: Path, tmp_path: Path) -> None:
-    out = tmp_path / "run"
-    common = ["--data", tiny_dataset, "--out", out, "--preset", "tiny", "--rerun", "off", "--threads", "1"]
-    bad = run_script("train_model", *common, "--steps", 2, "--bf16", "on")
+    out = tmp_path / "bad"
+    bad = run_script("train_model", "--data", tiny_dataset, "--out", out, "--preset", "tiny", "--rerun", "off",
+                     "--steps", 2, "--bf16", "on")  # fmt: skip
     assert "--bf16 on runs in the fused update: add --fused on" in one_line_error(bad, 2, "train_model")
     assert not out.exists()
-    r = run_script("train_model", *common, "--steps", 3, "--fused", "on", "--bf16", "on")
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert torch.load(out / "latest.pt", weights_only=False)["train_config"]["bf16"] is True
-    refused = run_script("train_model", *common, "--steps", 5, "--bf16", "off", "--resume")
-    assert "--bf16 False differs from the run" in one_line_error(refused, 2, "train_model")
-    resumed = run_script("train_model", *common, "--steps", 5, "--resume")
-    assert resumed.returncode == 0, resumed.stderr[-2000:]
-    straight = tmp_path / "straight"
-    r = run_script("train_model", *[straight if x == out else x for x in common], "--steps", 5, "--fused", "on",
-                   "--bf16", "on")  # fmt: skip
-    assert r.returncode == 0, r.stderr[-2000:]
-    a, b = (torch.load(d / "latest.pt", weights_only=False) for d in (out, straight))
-    for k, v in a["model"].items():  # resumed = uninterrupted, bit for bit
-        assert torch.equal(v, b["model"][k]), k
+    train_flag_is_kept(tiny_dataset, tmp_path, ["--fused", "on", "--bf16", "on"], "bf16")
 
 
 @needs_native

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import one_line_error, run_script
+from conftest import one_line_error, run_script, train_flag_is_kept
 
 from world_model.learned.fast import fuse, fused_weights
 from world_model.learned.fused import fused_observe, loop_kernels
@@ -132,21 +132,9 @@ def test_the_planner_plans_with_the_weights_of_the_last_fused_update() -> None:
 
 
 def test_the_flag_trains_is_kept_with_the_run_and_refuses_compile(tiny_dataset: Path, tmp_path: Path) -> None:
-    out = tmp_path / "run"
-    common = ["--data", tiny_dataset, "--out", out, "--preset", "tiny", "--rerun", "off", "--threads", "1"]
-    bad = run_script("train_model", *common, "--steps", 2, "--fused", "on", "--compile", "on")
+    out = tmp_path / "bad"
+    bad = run_script("train_model", "--data", tiny_dataset, "--out", out, "--preset", "tiny", "--rerun", "off",
+                     "--steps", 2, "--fused", "on", "--compile", "on")  # fmt: skip
     assert "--compile on and --fused on are two ways" in one_line_error(bad, 2, "train_model")
     assert not out.exists()
-    r = run_script("train_model", *common, "--steps", 3, "--fused", "on")
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert torch.load(out / "latest.pt", weights_only=False)["train_config"]["fused"] is True
-    refused = run_script("train_model", *common, "--steps", 5, "--fused", "off", "--resume")
-    assert "--fused False differs from the run" in one_line_error(refused, 2, "train_model")
-    resumed = run_script("train_model", *common, "--steps", 5, "--resume")
-    assert resumed.returncode == 0, resumed.stderr[-2000:]
-    straight = tmp_path / "straight"
-    r = run_script("train_model", *[straight if x == out else x for x in common], "--steps", 5, "--fused", "on")
-    assert r.returncode == 0, r.stderr[-2000:]
-    a, b = (torch.load(d / "latest.pt", weights_only=False) for d in (out, straight))
-    for k, v in a["model"].items():  # resumed = uninterrupted, bit for bit (the fused Adam's state included)
-        assert torch.equal(v, b["model"][k]), k
+    train_flag_is_kept(tiny_dataset, tmp_path, ["--fused", "on"], "fused")
