@@ -82,6 +82,7 @@ def test_the_flag_is_kept_with_the_run(tiny_dataset: Path, tmp_path: Path) -> No
 
 
 @needs_native
+@pytest.mark.skipif(ckernels.load() is None, reason="no C kernels here: the benchmark's FMA peak needs them")
 def test_the_update_benchmark_times_it_against_eager(tiny_dataset: Path, tmp_path: Path) -> None:
     import json
     import subprocess
