@@ -128,6 +128,24 @@ def test_workers_without_ray_installed_is_one_usage_line_and_nothing_is_created(
     assert not out.exists(), "nothing started"
 
 
+def test_a_local_ray_that_does_not_start_is_one_line_and_nothing_is_created(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import ray
+
+    from world_model.cli import RunError
+    from world_model.jobs import sweep as job
+
+    def fail(*args: object, **kwargs: object) -> None:  # what Ray raises when its node does not come up in time
+        raise Exception("The current node timed out during startup.")
+
+    monkeypatch.setattr(ray, "init", fail)
+    out = tmp_path / "sweep"
+    with pytest.raises(RunError, match=r"--workers 2: the local Ray instance did not start \(The current node"):
+        job.main(["--job", "run-mpc", "--task", "cartpole-swingup", "--workers", "2", "--out", str(out),
+                  "--", *MPC])
+    assert not out.exists(), "nothing started"
+
+
 def test_killed_driver_rerun_skips_finished_runs_and_resumes_the_partial_one(tmp_path: Path) -> None:
     out = tmp_path / "sweep"
     cmd = [sys.executable, str(ROOT / "scripts" / "sweep.py"), "--job", "train-agent", "--task", "cartpole-swingup",

@@ -56,8 +56,11 @@ def start(workers: int | None = None, address: str | None = None, timeout: float
     # Ray runs its workers at nice 15 by default, behind any other job on the machine: here the
     # workers do the work, so they run at the driver's priority.
     os.environ.setdefault("RAY_worker_niceness", "0")
-    ray.init(address="local", num_cpus=workers, include_dashboard=False, runtime_env=runtime_env, log_to_driver=False,
-             logging_level="ERROR")  # fmt: skip
+    try:
+        ray.init(address="local", num_cpus=workers, include_dashboard=False, runtime_env=runtime_env,
+                 log_to_driver=False, logging_level="ERROR")  # fmt: skip
+    except Exception as e:  # e.g. its node timing out on a machine too loaded to start it: one line
+        raise RunError(f"--workers {workers}: the local Ray instance did not start ({e})") from None
     return ray
 
 
