@@ -90,10 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     if variant:
         train_config = dataclasses.replace(train_config, compile=args.compile, fused=args.fused, bf16=args.bf16)
     if args.bf16:
-        try:
-            _cli.check_bf16(train_config)
-        except _cli.UsageError as e:
-            raise _cli.UsageError(f"--bf16: {e}") from None
+        _cli.check_bf16(train_config)
     run = new_run(model_config, train_config, spec, args.seed, torch.device("cpu"), observations)
     c_loop = loop_kernels(torch.device("cpu"), torch.float32) is not None  # where --fused runs its loop
     try:

@@ -16,7 +16,6 @@ over packed weights. Elsewhere it runs as torch ops (the same arithmetic, anothe
 
 from __future__ import annotations
 
-import contextlib
 import ctypes
 from typing import Any
 
@@ -27,6 +26,7 @@ from torch import Tensor
 from world_model.learned import ckernels
 from world_model.learned.fast import blocks16
 from world_model.learned.rssm import RSSM, Gaussian, LatentState, Observed
+from world_model.learned.training import low_precision
 
 
 def supported(model: RSSM) -> str | None:
@@ -73,7 +73,7 @@ def fused_observe(model: RSSM, embed: Tensor, actions: Tensor, noise: Tensor | N
     first, pre = model.post_net[0], model.pre_gru[0]
     # What does not depend on the carried state, for all steps at once ([L, B, H]): the action's share of the
     # transition's first layer and the embedding's share of the posterior's.
-    with _autocast(bf16, actions.device):
+    with low_precision(bf16, actions.device):
         a_part = F.linear(actions.transpose(0, 1), pre.weight[:, S:], pre.bias).float()
         e_part = F.linear(embed.transpose(0, 1), first.weight[:, D:], first.bias).float()
     zeros = torch.zeros(L, B, S, dtype=actions.dtype, device=actions.device)
@@ -84,14 +84,10 @@ def fused_observe(model: RSSM, embed: Tensor, actions: Tensor, noise: Tensor | N
         pre.weight, model.gru.weight_ih, model.gru.bias_ih, model.gru.weight_hh, model.gru.bias_hh, first.weight,
         model.post_net[2].weight, model.post_net[2].bias,
     )  # fmt: skip
-    with _autocast(bf16, actions.device):
+    with low_precision(bf16, actions.device):
         prior = model._gaussian(model.prior_net(deters).float())
     return Observed(states=LatentState(deters, stochs), posterior=Gaussian(means, stds), prior=prior,
                     last=LatentState(deters[:, -1], stochs[:, -1]))  # fmt: skip
-
-
-def _autocast(bf16: bool, device: torch.device) -> contextlib.AbstractContextManager[Any]:
-    return torch.autocast(device.type, dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
 
 
 _elu_backward = torch.ops.aten.elu_backward  # (grad, alpha, scale, input_scale, is_result, result): autograd's own

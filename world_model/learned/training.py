@@ -205,10 +205,10 @@ def elbo(
     return loss, parts
 
 
-def low_precision(config: TrainConfig, device: torch.device) -> contextlib.AbstractContextManager[Any]:
-    """Where ``config.bf16`` asks for it, autocast to bfloat16 (the matmuls; torch keeps its float32 ops float32),
+def low_precision(bf16: bool, device: torch.device) -> contextlib.AbstractContextManager[Any]:
+    """With ``bf16`` (``TrainConfig.bf16``), autocast to bfloat16 (the matmuls; torch keeps its float32 ops float32),
     else nothing."""
-    return torch.autocast(device.type, dtype=torch.bfloat16) if config.bf16 else contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
 
 
 def elbo_and_states(model: RSSM, obs: Tensor, action: Tensor, reward: Tensor, config: TrainConfig,
@@ -229,12 +229,12 @@ def elbo_and_states(model: RSSM, obs: Tensor, action: Tensor, reward: Tensor, co
     elif config.fused:
         from world_model.learned.fused import fused_observe
 
-        with low_precision(config, x.device):
+        with low_precision(config.bf16, x.device):
             embed = model.encoder(x).float()
         out = fused_observe(model, embed, action, model.observe_noise(action, sample, generator), bf16=config.bf16)
     else:
         out = model.observe(model.encoder(x), action, embedded=True, sample=sample, generator=generator)
-    with low_precision(config, x.device):
+    with low_precision(config.bf16, x.device):
         recon = model.decoder(out.states.features()).float()
         predicted_reward = model.reward(out.states).float()
     if ends is None:  # kept as written: runs without a continuation head stay bit for bit the same
