@@ -112,6 +112,17 @@ def tiny_model(tiny_dataset: Path) -> Path:
     return out
 
 
+@pytest.fixture(scope="session")
+def tiny_value_model(tiny_dataset: Path) -> Path:
+    """A tiny RSSM with a value head, trained 2 steps on ``tiny_dataset`` by train_model.py: its OUT folder (for
+    the benchmarks that plan with a model's own budget, as the loop's value models do)."""
+    out = tiny_dataset.parent / "value-model"
+    r = run_script("train_model", "--data", tiny_dataset, "--out", out, "--preset", "tiny", "--rerun", "off",
+                   "--threads", "1", "--steps", 2, "--value", "on")  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    return out
+
+
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption("--stress-out", type=Path, default=None,
                      help="folder where the stress kill loops write their reports as JSON (BENCHMARKS.md's table)")

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import HANG_S, ROOT, run_script
+from conftest import HANG_S, ROOT
 
 from world_model.learned import ckernels
 
@@ -16,11 +16,8 @@ SCRIPT = ROOT / "benchmarks" / "decision_bench.py"
 
 
 @pytest.mark.skipif(ckernels.load() is None, reason="no C kernels here: the benchmark's FMA peak needs them")
-def test_the_benchmark_times_real_decisions_and_counts_their_flops(tiny_dataset: Path, tmp_path: Path) -> None:
-    trained = tmp_path / "model"
-    r = run_script("train_model", "--data", tiny_dataset, "--out", trained, "--preset", "tiny", "--rerun", "off",
-                   "--threads", "1", "--steps", 2, "--value", "on")  # fmt: skip
-    assert r.returncode == 0, r.stderr[-2000:]
+def test_the_benchmark_times_real_decisions_and_counts_their_flops(tiny_value_model: Path, tmp_path: Path) -> None:
+    trained = tiny_value_model
     out = tmp_path / "dec.json"
     cmd = [sys.executable, str(SCRIPT), "--model", str(trained), "--decisions", "3", "--pairs", "2", "--json", str(out)]
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=HANG_S)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import HANG_S, ROOT, run_script
+from conftest import HANG_S, ROOT
 
 from world_model.learned import diagnosis
 from world_model.learned.rssm import RSSM, RSSMConfig
@@ -59,11 +59,8 @@ def test_value_calibration_uses_the_discounted_return_that_followed() -> None:
         diagnosis.value_calibration(m, ep, discount=0.5, tail=29)
 
 
-def test_the_benchmark_plans_real_episodes_and_writes_its_json(tiny_dataset: Path, tmp_path: Path) -> None:
-    trained = tmp_path / "model"
-    r = run_script("train_model", "--data", tiny_dataset, "--out", trained, "--preset", "tiny", "--rerun", "off",
-                   "--threads", "1", "--steps", 2, "--value", "on")  # fmt: skip
-    assert r.returncode == 0, r.stderr[-2000:]
+def test_the_benchmark_plans_real_episodes_and_writes_its_json(tiny_value_model: Path, tmp_path: Path) -> None:
+    trained = tiny_value_model
     out = tmp_path / "diag.json"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "model_diagnosis.py"), "--model", str(trained), "--episodes", "1",
            "--particles", "2", "--json", str(out)]  # fmt: skip
