@@ -65,11 +65,22 @@ class ObserveLoop(ctypes.Structure):
                 *((name, _P) for name in OBSERVE_POINTERS)]  # fmt: skip
 
 
+class RSSMPairs(ctypes.Structure):
+    """``rssm_pairs`` of kernels.c: the bfloat16 pair-packed matmul weights of ``rssm_imagine_bf16``
+    (``fast.pack_pairs``)."""
+
+    _fields_ = [*((name, _P) for name in ("w_x", "w_gx", "w_gh", "w_p1", "w_p2")), ("w_head", _P * MAX_HEAD)]
+
+
 _W = ctypes.POINTER(RSSMWeights)
 #: name -> (argument types, return type)
 SIGNATURES = {
     "rssm_workspace": ((_W, _I, _I), _I),
     "rssm_imagine": ((_W, _I, _I, _I, _P, _I, _P, _I, _P, _P, _I, _I, _P, _I, _P, _I, _I, _P), None),
+    "rssm_workspace_bf16": ((_W, _I, _I), _I),
+    "rssm_imagine_bf16": ((_W, ctypes.POINTER(RSSMPairs), _I, _I, _I, _P, _I, _P, _I, _P, _P, _I, _I, _P, _I, _P, _I,
+                           _I, _P), _I),
+    "rssm_has_bf16": ((), _I),
     "rssm_build": ((), ctypes.c_char_p),
     "observe_forward": ((ctypes.POINTER(ObserveLoop),), None),
     "observe_backward": ((ctypes.POINTER(ObserveLoop),), None),

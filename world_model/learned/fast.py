@@ -440,21 +440,72 @@ def pack_weights(f: FusedRSSM) -> PackedWeights:
     return packed
 
 
+def _pairs(blocks: Tensor, *parts: int) -> Tensor:
+    """``blocks16``'s ``[nb, K, G, 16]`` -> kernels.c's bf16 pairs ``[nb, sum ceil(K_i/2), G, 16]`` (int32 words):
+    each of ``parts`` (the K_i of the layer's inputs, in order) zero-padded to even, then k and k + 1 side by side
+    in one word (k in the low half), rounded to bfloat16 (nearest even, as the kernels round the inputs)."""
+    nb, _, G, _ = blocks.shape
+    out = []
+    for part in blocks.split(list(parts), 1):
+        K = part.shape[1]
+        padded = F.pad(part, (0, 0, 0, 0, 0, K % 2))
+        pairs = padded.reshape(nb, -1, 2, G, 16).permute(0, 1, 3, 4, 2).to(torch.bfloat16).contiguous()
+        out.append(pairs.view(torch.int32).squeeze(-1))
+    return torch.cat(out, 1).contiguous()
+
+
+@dataclass(frozen=True)
+class PackedPairs:
+    """A FusedRSSM's matmul weights packed as bfloat16 pairs for ``rssm_imagine_bf16``, and its struct."""
+
+    tensors: dict[str, Tensor]
+    """The packed weights (kept alive here: the struct holds raw pointers into them)."""
+    struct: ckernels.RSSMPairs
+    """kernels.c's ``rssm_pairs``."""
+
+
+def pack_pairs(f: FusedRSSM) -> PackedPairs:
+    """``f``'s matmul weights for the bf16 imagination (the biases and the head's last layer stay
+    ``pack_weights``'), cached on ``f``."""
+    hit = f.packed.get("bf16")
+    if hit is not None:
+        return hit
+    D, S, A, U = f.sizes
+    t = pack_weights(f).tensors
+    tensors = {"w_x": _pairs(t["w_x"], S, A), "w_gx": _pairs(t["w_gx"], U), "w_gh": _pairs(t["w_gh"], D),
+               "w_p1": _pairs(t["w_p1"], D), "w_p2": _pairs(t["w_p2"], U)}  # fmt: skip
+    head = []
+    for i in range(len(f.reward)):
+        if i > 0 and i == len(f.reward) - 1:  # the 1-wide last layer: kernels.c's float32 dot product
+            break
+        w = t[f"w_head{i}"]
+        head.append(_pairs(w, D, S) if i == 0 else _pairs(w, w.shape[1]))
+    for i, w in enumerate(head):
+        tensors[f"w_head{i}"] = w
+    n = ckernels.MAX_HEAD
+    struct = ckernels.RSSMPairs(*(tensors[k].data_ptr() for k in ("w_x", "w_gx", "w_gh", "w_p1", "w_p2")),
+                                (ctypes.c_void_p * n)(*(w.data_ptr() for w in head)))  # fmt: skip
+    packed = PackedPairs(tensors, struct)
+    f.packed["bf16"] = packed
+    return packed
+
+
 _POOL: dict[int, ThreadPoolExecutor] = {}  # threads -> the pool that runs the C path's other row ranges
 
 
 def _imagine_c(lib: ctypes.CDLL, f: FusedRSSM, h0: Tensor, z0: Tensor, actions: Tensor, noise: Tensor | None,
-               rewards: Tensor, feat: Tensor | None) -> None:
-    """All B rows through ``rssm_imagine``: ``actions [B, H, A]``, ``noise [H, B, S]`` -> ``rewards [B, H]`` and,
-    when given, ``feat [B, H, D + S]`` (every argument float32, contiguous where it is read as a block; ``h0``,
-    ``z0`` with unit column stride, rows at any stride).
+               rewards: Tensor, feat: Tensor | None, bf16: bool = False) -> None:
+    """All B rows through ``rssm_imagine`` (``bf16``: ``rssm_imagine_bf16``): ``actions [B, H, A]``, ``noise
+    [H, B, S]`` -> ``rewards [B, H]`` and, when given, ``feat [B, H, D + S]`` (every argument float32, contiguous
+    where it is read as a block; ``h0``, ``z0`` with unit column stride, rows at any stride).
 
     Rows are independent, so with ``torch.get_num_threads()`` > 1 the row blocks are split into that many
     ranges, one call each on a thread pool (ctypes releases the GIL): the C path uses the cores torch would."""
     B, H, _ = actions.shape
     w = ctypes.byref(pack_weights(f).struct)
     R = block_rows(B, torch.get_num_threads())
-    work_floats = int(lib.rssm_workspace(w, R, H))
+    pairs = ctypes.byref(pack_pairs(f).struct) if bf16 else None
+    work_floats = int(lib.rssm_workspace_bf16(w, R, H) if bf16 else lib.rssm_workspace(w, R, H))
 
     def run(r0: int, r1: int) -> None:
         n = None if noise is None else noise[:, r0:r1]
@@ -463,9 +514,13 @@ def _imagine_c(lib: ctypes.CDLL, f: FusedRSSM, h0: Tensor, z0: Tensor, actions: 
         f_ptr, f_st, f_ld = (None, 0, 0) if ft is None else (ft.data_ptr(), ft.stride(1), ft.stride(0))
         # cached per thread; the local name keeps it alive through the call even if the cache drops it
         work = _scratch(f, ("work", work_floats), lambda: torch.empty(work_floats, dtype=torch.float32))
-        lib.rssm_imagine(w, r1 - r0, H, R, h0[r0].data_ptr(), h0.stride(0), z0[r0].data_ptr(), z0.stride(0),
-                         actions[r0].data_ptr(), n_ptr, n_st, n_ld, rewards[r0].data_ptr(), rewards.stride(0), f_ptr,
-                         f_st, f_ld, work.data_ptr())  # fmt: skip
+        args = (r1 - r0, H, R, h0[r0].data_ptr(), h0.stride(0), z0[r0].data_ptr(), z0.stride(0),
+                actions[r0].data_ptr(), n_ptr, n_st, n_ld, rewards[r0].data_ptr(), rewards.stride(0), f_ptr, f_st,
+                f_ld, work.data_ptr())  # fmt: skip
+        if pairs is None:
+            lib.rssm_imagine(w, *args)
+        elif lib.rssm_imagine_bf16(w, pairs, *args) != 0:
+            raise RuntimeError("rssm_imagine_bf16 is not built here (the compiler does not target AVX512_BF16)")
 
     blocks = -(-B // R)
     threads = min(torch.get_num_threads(), blocks)
@@ -507,6 +562,7 @@ def imagine_rewards(
     chunk: int | None = DEFAULT_CHUNK,
     keep_states: bool = False,
     kernels: bool | None = None,
+    bf16: bool = False,
 ) -> tuple[Tensor, LatentState | None]:
     """Predicted rewards ``[B, H]`` of imagining ``actions [B, H, A]`` from ``start [B]``.
 
@@ -514,7 +570,9 @@ def imagine_rewards(
     ``imagine`` would make (``draw_noise``), or None for the prior mean. ``chunk`` rows are imagined at a
     time (None: all at once). With ``keep_states`` the imagined states ``[B, H]`` are returned too.
     ``kernels``: use the C path (``world_model.learned.ckernels``) on the CPU; None: when it loads, False: never
-    (eager torch; True raises if it cannot be loaded). ``chunk`` only matters on the eager path.
+    (eager torch; True raises if it cannot be loaded). ``chunk`` only matters on the eager path. ``bf16``: the C
+    path's matmuls in bfloat16 (``rssm_imagine_bf16``: the results differ by bfloat16's rounding); RuntimeError
+    where the kernels are not built for AVX512_BF16.
     """
     D, S, A, _ = fused.sizes
     B, H = actions.shape[:2]
@@ -533,13 +591,17 @@ def imagine_rewards(
         h0, z0 = start.deter.to(device, torch.float32), start.stoch.to(device, torch.float32)
         if noise is not None:
             noise = noise.to(device, torch.float32)
-        lib = _kernels(kernels, fused)
+        if bf16 and kernels is False:
+            raise ValueError("bf16 imagination runs in the C kernels: it cannot be had with kernels=False")
+        lib = _kernels(True if bf16 else kernels, fused)
+        if bf16 and (lib is None or not lib.rssm_has_bf16()):
+            raise RuntimeError("bf16 imagination needs the C kernels built for a CPU with AVX512_BF16")
         if lib is not None:
             # start rows are copied in by C from any row stride (0 for one belief broadcast over the rows)
             h0, z0 = (x if x.stride(-1) == 1 else x.contiguous() for x in (h0, z0))
             actions = actions.contiguous()
             noise = None if noise is None else noise.contiguous()
-            _imagine_c(lib, fused, h0, z0, actions, noise, rewards, feat_all)
+            _imagine_c(lib, fused, h0, z0, actions, noise, rewards, feat_all, bf16)
         else:
             scratch = buffers(fused, C, H)
             for c0 in range(0, B, C):

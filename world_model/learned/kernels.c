@@ -785,6 +785,284 @@ void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, con
     }
 }
 
+/* ------------------------------------------------------------------------------------------------
+ * rssm_imagine with its matmuls in bfloat16 (AVX512_BF16's dot products, float32 sums): the same step, but
+ * every matmul input is rounded to bfloat16 (nearest even) once per layer and each weight once when packed
+ * (fast.py's ``pack_pairs``). A dot product then takes two k at a time: the weights of k and k + 1 sit side
+ * by side ([blocks][ceil(K/2)][columns][2]), an input row is its bf16 values in order (a 32-bit word per
+ * pair), and one vdpbf16ps adds both products to each float32 lane: twice the multiply-adds of an FMA per
+ * instruction. The epilogues (biases, gates, ELU, the sample) and the reward head's last layer (a float32 dot
+ * product) are rssm_imagine's. Results differ from the float32 kernel by bfloat16's rounding (8 bits).
+ * Built where the compiler targets AVX512_BF16; elsewhere rssm_imagine_bf16 returns -1. */
+#if defined(__AVX512F__) && defined(__AVX512BF16__)
+#include <immintrin.h>
+#define BF16_OK 1
+typedef struct {
+    const uint32_t *w_x;              /* [ceil(U/16)][ceil(S/2) + ceil(A/2)][16]: on z, then a */
+    const uint32_t *w_gx, *w_gh;      /* [ceil(D/16)][ceil(U or D / 2)][48] */
+    const uint32_t *w_p1;             /* [ceil(U/16)][ceil(D/2)][16] */
+    const uint32_t *w_p2;             /* [ceil(S/16)][ceil(U/2)][32] */
+    const uint32_t *w_head[MAX_HEAD]; /* all but the last (1-wide) layer: [ceil(width/16)][pairs of in][16] */
+} rssm_pairs;
+
+static inline int64_t pairs_of(int64_t K) { return (K + 1) / 2; }
+static inline int64_t pair_ld(int64_t K) { return pad16(pairs_of(K)); }
+
+/* out[r, :ceil(K/2)] = a[r, :K] as bf16 pairs (K odd: a zero after the last), R rows. */
+static void to_pairs(const float *restrict a, int64_t lda, int64_t K, int64_t R, uint32_t *restrict out,
+                     int64_t ldo) {
+    for (int64_t r = 0; r < R; r++) {
+        const float *x = a + r * lda;
+        uint32_t *o = out + r * ldo;
+        for (int64_t k = 0; k < K; k += 32) {
+            const int64_t left = K - k;
+            const __mmask16 m0 = left >= 16 ? (__mmask16)0xffff : (__mmask16)((1u << left) - 1u);
+            const __mmask16 m1 = left >= 32 ? (__mmask16)0xffff
+                                 : left > 16 ? (__mmask16)((1u << (left - 16)) - 1u) : (__mmask16)0;
+            __m512bh v = _mm512_cvtne2ps_pbh(_mm512_maskz_loadu_ps(m1, x + k + 16), _mm512_maskz_loadu_ps(m0, x + k));
+            const int64_t words = left >= 32 ? 16 : (left + 1) / 2;
+            _mm512_mask_storeu_epi32(o + k / 2, (__mmask16)((1u << words) - 1u), (__m512i)v);
+        }
+    }
+}
+
+/* tile_dense_n over pairs: out[r, :16 nv] = epi(a1[r] . B[:P1] + a2[r] . B[P1:]) for mr rows, a1, a2 bf16 pair
+ * rows (strides ld1, ld2, in words), B's streams b0, b1 of [P1 + P2][ldb] words. */
+static inline __attribute__((always_inline)) void tile_dense_bf_n(const uint32_t *restrict a1, int64_t ld1,
+                                                                  int64_t P1, const uint32_t *restrict a2,
+                                                                  int64_t ld2, int64_t P2,
+                                                                  const uint32_t *restrict b0,
+                                                                  const uint32_t *restrict b1, int64_t ldb, int nv,
+                                                                  int epi, const float *bias, float *restrict out,
+                                                                  int64_t ldo, int mr) {
+    __m512 c0[MR], c1[MR];
+    for (int r = 0; r < mr; r++) c0[r] = c1[r] = _mm512_setzero_ps();
+    const uint32_t *restrict as[2] = {a1, a2};
+    const int64_t lds[2] = {ld1, ld2}, Ps[2] = {P1, P2};
+    for (int part = 0; part < 2; part++) {
+        const uint32_t *restrict a = as[part];
+        for (int64_t k = 0; k < Ps[part]; k++) {
+            __m512bh x0 = (__m512bh)_mm512_loadu_si512(b0 + k * ldb);
+            __m512bh x1 = nv == 2 ? (__m512bh)_mm512_loadu_si512(b1 + k * ldb) : x0;
+#pragma GCC unroll 12
+            for (int r = 0; r < mr; r++) {
+                __m512bh s = (__m512bh)_mm512_set1_epi32((int)a[r * lds[part] + k]);
+                c0[r] = _mm512_dpbf16_ps(c0[r], s, x0);
+                if (nv == 2) c1[r] = _mm512_dpbf16_ps(c1[r], s, x1);
+            }
+        }
+        b0 += Ps[part] * ldb, b1 += Ps[part] * ldb;
+    }
+    for (int r = 0; r < mr; r++) {
+        if (epi == EPI_STORE) {
+            _mm512_storeu_ps(out + r * ldo, c0[r]);
+            if (nv == 2) _mm512_storeu_ps(out + r * ldo + VL, c1[r]);
+        } else {
+            store16(out + r * ldo, act16(vadd((v16)c0[r], load16(bias)), epi == EPI_ELU));
+            if (nv == 2) store16(out + r * ldo + VL, act16(vadd((v16)c1[r], load16(bias + VL)), epi == EPI_ELU));
+        }
+    }
+}
+
+#define BF_TILE(NV, EPI, MRC) tile_dense_bf_n(a1, ld1, P1, a2, ld2, P2, b0, b1, ldb, NV, EPI, bias, out, ldo, MRC)
+#define BF_TILES(NV, EPI)                                  \
+    if (nv == NV && epi == EPI) {                          \
+        if (mr == MR) BF_TILE(NV, EPI, MR);                \
+        else if (mr == 8) BF_TILE(NV, EPI, 8);             \
+        else if (mr == 4) BF_TILE(NV, EPI, 4);             \
+        else BF_TILE(NV, EPI, 2);                          \
+        return;                                            \
+    }
+static void tile_dense_bf(const uint32_t *a1, int64_t ld1, int64_t P1, const uint32_t *a2, int64_t ld2, int64_t P2,
+                          const uint32_t *b0, const uint32_t *b1, int64_t ldb, int nv, int epi, const float *bias,
+                          float *out, int64_t ldo, int mr) {
+    BF_TILES(2, EPI_ELU) BF_TILES(2, EPI_BIAS) BF_TILES(2, EPI_STORE)
+    BF_TILES(1, EPI_ELU) BF_TILES(1, EPI_BIAS) BF_TILES(1, EPI_STORE)
+}
+#undef BF_TILES
+#undef BF_TILE
+
+/* dense_layer over pairs (N > 1 or a second input: the 1-wide last head layer stays dense_layer's). */
+static void dense_layer_bf(const uint32_t *a1, int64_t ld1, int64_t K1, const uint32_t *a2, int64_t ld2, int64_t K2,
+                           const uint32_t *W, const float *b, int64_t N, int64_t R, int act, float *out,
+                           int64_t ldo) {
+    const int64_t nb = (N + VL - 1) / VL, P1 = pairs_of(K1), P2 = K2 ? pairs_of(K2) : 0, P = P1 + P2;
+    for (int64_t jb = 0; jb < nb; jb += DENSE_NV) {
+        const int nv = DENSE_NV == 2 && jb + 1 < nb ? 2 : 1;
+        const uint32_t *b0 = W + jb * P * VL, *b1 = b0 + P * VL;
+        const float *bias = b + jb * VL;
+        for (int64_t i = 0; i < R; i += MR) {
+            const int mr = tile_rows(R - i, MR);
+            tile_dense_bf(a1 + i * ld1, ld1, P1, P2 ? a2 + i * ld2 : NULL, ld2, P2, b0, b1, VL, nv,
+                          act ? EPI_ELU : EPI_BIAS, bias, out + i * ldo + jb * VL, ldo, mr);
+        }
+    }
+}
+
+/* One GRU phase over pairs (h 0: x; h 1: h, then the outputs) for a 16-unit block, mr rows, K whole. */
+static inline __attribute__((always_inline)) void tile_gru_bf_n(const uint32_t *restrict a, int64_t lda, int64_t P,
+                                                                const uint32_t *restrict wb, int h,
+                                                                float acc[][4 * VL], const float *restrict b,
+                                                                const float *restrict hp, float *restrict ho,
+                                                                int64_t ld, int mr) {
+    __m512 cr[MR_GRU], cu[MR_GRU], cn[MR_GRU];
+    for (int r = 0; r < mr; r++) {
+        cr[r] = h ? _mm512_loadu_ps(acc[r]) : _mm512_setzero_ps();
+        cu[r] = h ? _mm512_loadu_ps(acc[r] + VL) : _mm512_setzero_ps();
+        cn[r] = _mm512_setzero_ps();
+    }
+    for (int64_t k = 0; k < P; k++) {
+        __m512bh w0 = (__m512bh)_mm512_loadu_si512(wb + k * 48), w1 = (__m512bh)_mm512_loadu_si512(wb + k * 48 + 16),
+                 w2 = (__m512bh)_mm512_loadu_si512(wb + k * 48 + 32);
+#pragma GCC unroll 6
+        for (int r = 0; r < mr; r++) {
+            __m512bh s = (__m512bh)_mm512_set1_epi32((int)a[r * lda + k]);
+            cr[r] = _mm512_dpbf16_ps(cr[r], s, w0);
+            cu[r] = _mm512_dpbf16_ps(cu[r], s, w1);
+            cn[r] = _mm512_dpbf16_ps(cn[r], s, w2);
+        }
+    }
+    if (h) {
+        v16 gr[MR_GRU], gu[MR_GRU], gh[MR_GRU];
+        for (int r = 0; r < mr; r++) gr[r] = (v16)cr[r], gu[r] = (v16)cu[r], gh[r] = (v16)cn[r];
+        gru_tile_out(mr, gr, gu, gh, acc, b, hp, ho, ld);
+        return;
+    }
+    for (int r = 0; r < mr; r++) {
+        _mm512_storeu_ps(acc[r], cr[r]);
+        _mm512_storeu_ps(acc[r] + VL, cu[r]);
+        _mm512_storeu_ps(acc[r] + 2 * VL, cn[r]);
+    }
+}
+
+static void gru_phase_bf(const uint32_t *a, int64_t lda, int64_t K, const uint32_t *wb, int h, float acc[][4 * VL],
+                         const float *b, const float *hp, float *ho, int64_t ld, int64_t R) {
+    const int64_t P = pairs_of(K);
+    for (int64_t i = 0; i < R; i += MR_GRU) {
+        const int mr = tile_rows(R - i, MR_GRU);
+        const uint32_t *ai = a + i * lda;
+        const float *hpi = hp ? hp + i * ld : NULL;
+        float *hoi = ho ? ho + i * ld : NULL;
+        if (mr == MR_GRU) tile_gru_bf_n(ai, lda, P, wb, h, acc + i, b, hpi, hoi, ld, MR_GRU);
+        else if (mr == 4) tile_gru_bf_n(ai, lda, P, wb, h, acc + i, b, hpi, hoi, ld, 4);
+        else tile_gru_bf_n(ai, lda, P, wb, h, acc + i, b, hpi, hoi, ld, 2);
+    }
+}
+
+/* rssm_imagine's workspace plus the pair copies of every matmul input. */
+int64_t rssm_workspace_bf16(const rssm_weights *w, int64_t R, int64_t H) {
+    const int64_t Wq = pair_ld(head_pad(w));
+    return rssm_workspace(w, R, H) + R * (pair_ld(w->S) + pair_ld(w->A) + pair_ld(w->U) + 2 * pair_ld(w->D) +
+                                          pair_ld(w->U) + Wq);
+}
+
+int64_t rssm_imagine_bf16(const rssm_weights *w, const rssm_pairs *q, int64_t rows, int64_t H, int64_t R,
+                          const float *restrict h0, int64_t ld_h0, const float *restrict z0, int64_t ld_z0,
+                          const float *restrict actions, const float *restrict noise, int64_t st_n, int64_t ld_n,
+                          float *restrict rewards, int64_t ld_r, float *restrict feat, int64_t st_f, int64_t ld_f,
+                          float *restrict work) {
+    const int64_t D = w->D, S = w->S, U = w->U, A = w->A;
+    const int64_t Dp = pad16(D), Up = pad16(U), Sp = pad16(S), Wp = head_pad(w);
+    const int64_t lzq = pair_ld(S), laq = pair_ld(A), lxq = pair_ld(U), lhq = pair_ld(D), lyq = pair_ld(Wp);
+    float *hb[2] = {work, work + R * Dp};
+    float *xb = work + 2 * R * Dp, *pb = xb + R * Up, *zb = pb + R * Up;
+    float(*gacc)[4 * VL] = (float(*)[4 * VL])(zb + R * Sp);
+    float *ab = zb + R * Sp + R * 4 * VL, *yb[2] = {ab + R * H * A, ab + R * H * A + R * Wp};
+    uint32_t *zq = (uint32_t *)(work + rssm_workspace(w, R, H)), *aq = zq + R * lzq, *xq = aq + R * laq;
+    uint32_t *hq[2] = {xq + R * lxq, xq + R * lxq + R * lhq}, *pq = hq[1] + R * lhq, *yq = pq + R * lxq;
+    float acc[MR][2 * VL] __attribute__((aligned(64)));
+    memset(work, 0, sizeof(float) * rssm_workspace_bf16(w, R, H));
+    for (int64_t r0 = 0; r0 < rows; r0 += R) {
+        const int64_t m = rows - r0 < R ? rows - r0 : R;
+        if (m < R) {
+            memset(hb[0] + m * Dp, 0, sizeof(float) * (R - m) * Dp);
+            memset(zb + m * Sp, 0, sizeof(float) * (R - m) * Sp);
+            memset(ab + m * H * A, 0, sizeof(float) * (R - m) * H * A);
+        }
+        for (int64_t r = 0; r < m; r++) {
+            memcpy(hb[0] + r * Dp, h0 + (r0 + r) * ld_h0, sizeof(float) * D);
+            memcpy(zb + r * Sp, z0 + (r0 + r) * ld_z0, sizeof(float) * S);
+            memcpy(ab + r * H * A, actions + (r0 + r) * H * A, sizeof(float) * H * A);
+        }
+        to_pairs(hb[0], Dp, D, R, hq[0], lhq);
+        to_pairs(zb, Sp, S, R, zq, lzq);
+        for (int64_t t = 0; t < H; t++) {
+            float *hp = hb[t & 1], *hn = hb[(t + 1) & 1];
+            uint32_t *hpq = hq[t & 1], *hnq = hq[(t + 1) & 1];
+            to_pairs(ab + t * A, H * A, A, R, aq, laq);
+            dense_layer_bf(zq, lzq, S, aq, laq, A, q->w_x, w->b_x, U, R, 1, xb, Up);
+            to_pairs(xb, Up, U, R, xq, lxq);
+            for (int64_t jb = 0; jb < Dp / VL; jb++) {
+                const uint32_t *wx = q->w_gx + jb * pairs_of(U) * 48, *wh = q->w_gh + jb * pairs_of(D) * 48;
+                const float *b = w->b_g + jb * 64;
+                gru_phase_bf(xq, lxq, U, wx, 0, gacc, b, NULL, NULL, 0, R);
+                gru_phase_bf(hpq, lhq, D, wh, 1, gacc, b, hp + jb * VL, hn + jb * VL, Dp, R);
+            }
+            to_pairs(hn, Dp, D, R, hnq, lhq);
+            dense_layer_bf(hnq, lhq, D, NULL, 0, 0, q->w_p1, w->b_p1, U, R, 1, pb, Up);
+            to_pairs(pb, Up, U, R, pq, lxq);
+            for (int64_t sb = 0; sb < Sp / VL; sb++) {
+                const uint32_t *b0 = q->w_p2 + sb * pairs_of(U) * 2 * VL;
+                const float *b = w->b_p2 + sb * 2 * VL;
+                const int64_t n = S - sb * VL < VL ? S - sb * VL : VL;
+                for (int64_t i = 0; i < R; i += MR_PAIR) {
+                    const int mr = tile_rows(R - i, MR_PAIR);
+                    tile_dense_bf(pq + i * lxq, lxq, pairs_of(U), NULL, 0, 0, b0, b0 + VL, 2 * VL, 2, EPI_STORE, NULL,
+                                  acc[0], 2 * VL, mr);
+                    for (int64_t r = 0; r < mr; r++) {
+                        const float *e = noise && i + r < m ? noise + t * st_n + (r0 + i + r) * ld_n + sb * VL : NULL;
+                        prior_sample(zb + (i + r) * Sp + sb * VL, acc[r], b, e, n, w->min_std);
+                    }
+                }
+            }
+            to_pairs(zb, Sp, S, R, zq, lzq); /* the head's input now, the next step's GRU input layer's next */
+            const float *y = hn;
+            int64_t ld_y = Dp, K = D;
+            for (int64_t l = 0; l < w->n_head; l++) {
+                const int last = l == w->n_head - 1;
+                if (last && l > 0) {
+                    dense_layer(y, ld_y, K, NULL, 0, 0, w->w_head[l], w->b_head[l], 1, R, 0, yb[l & 1], Wp);
+                } else if (l == 0) {
+                    dense_layer_bf(hnq, lhq, D, zq, lzq, S, q->w_head[0], w->b_head[0], w->head_width[0], R, !last,
+                                   yb[0], Wp);
+                } else {
+                    to_pairs(y, ld_y, K, R, yq, lyq);
+                    dense_layer_bf(yq, lyq, K, NULL, 0, 0, q->w_head[l], w->b_head[l], w->head_width[l], R, 1,
+                                   yb[l & 1], Wp);
+                }
+                y = yb[l & 1], ld_y = Wp, K = w->head_width[l];
+            }
+            for (int64_t r = 0; r < m; r++) rewards[(r0 + r) * ld_r + t] = y[r * Wp];
+            if (feat) {
+                for (int64_t r = 0; r < m; r++) {
+                    float *f = feat + t * st_f + (r0 + r) * ld_f;
+                    memcpy(f, hn + r * Dp, sizeof(float) * D);
+                    memcpy(f + D, zb + r * Sp, sizeof(float) * S);
+                }
+            }
+        }
+    }
+    return 0;
+}
+#else
+#define BF16_OK 0
+typedef struct {
+    const void *w[5 + MAX_HEAD];
+} rssm_pairs;
+int64_t rssm_workspace_bf16(const rssm_weights *w, int64_t R, int64_t H) { return rssm_workspace(w, R, H); }
+int64_t rssm_imagine_bf16(const rssm_weights *w, const rssm_pairs *q, int64_t rows, int64_t H, int64_t R,
+                          const float *h0, int64_t ld_h0, const float *z0, int64_t ld_z0, const float *actions,
+                          const float *noise, int64_t st_n, int64_t ld_n, float *rewards, int64_t ld_r, float *feat,
+                          int64_t st_f, int64_t ld_f, float *work) {
+    (void)w, (void)q, (void)rows, (void)H, (void)R, (void)h0, (void)ld_h0, (void)z0, (void)ld_z0, (void)actions,
+        (void)noise, (void)st_n, (void)ld_n, (void)rewards, (void)ld_r, (void)feat, (void)st_f, (void)ld_f,
+        (void)work;
+    return -1;
+}
+#endif
+/* 1 where rssm_imagine_bf16 is built (the compiler targets AVX512_BF16), else 0. */
+int64_t rssm_has_bf16(void) { return BF16_OK; }
+
 /* The machine's peak at the kernels' own vector width (bench_planner's fraction_of_fma_peak): ``iters`` rounds
  * of FMA_CHAINS independent chains, each a dependent acc = b + acc * a on 16 lanes (one zmm, or VPARTS native
  * vectors), so that chains x parts cover FMA latency x pipes on the CPUs measured and nothing but the FMA
