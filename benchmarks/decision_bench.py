@@ -20,6 +20,10 @@ the GRU's input layer, the GRU, the prior and the reward head), v the value head
 arithmetic are left out, so each fraction is a lower bound. The medians of the per-pair ratios are
 ``fraction_of_fma_peak`` (the decision's), ``imagination_fraction_of_fma_peak`` and the shares of a decision spent
 in the imagination, in the value head and in the rest. Times are process CPU time (one torch thread).
+
+With ``--compare-bf16`` a second agent of the same model and seed plans the same way with bfloat16 imagination
+(train_agent's ``--plan-bf16 on``), its decisions and imagination timed in the same rounds: ``bf16`` gives the
+medians of the per-round ratios of their times to the float32 ones'.
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ from data import atomic
 from world_model import cli as _cli  # first: sets MUJOCO_GL before mujoco is imported
 
 
-def run(model: Path, decisions: int, pairs: int, noise: float, seed: int) -> dict[str, Any]:
+def run(model: Path, decisions: int, pairs: int, noise: float, seed: int, compare_bf16: bool = False) -> dict[str, Any]:
     import numpy as np
     import torch
     from torch import nn
@@ -47,22 +51,27 @@ def run(model: Path, decisions: int, pairs: int, noise: float, seed: int) -> dic
     from world_model.learned.rssm import LatentState
 
     rssm, spec, _ = load_run(model)
-    env = _cli.build_env(spec.task, seed=seed, action_repeat=spec.action_repeat)
-    agent = api.load_agent(model, env, seed=seed, noise=noise)
+    variants = {"": False, "bf16_": True} if compare_bf16 else {"": None}  # None: as the model's loop planned
+    agents, envs, obs = {}, {}, {}
+    for v, bf16 in variants.items():  # one agent and environment each, seeded alike
+        envs[v] = _cli.build_env(spec.task, seed=seed, action_repeat=spec.action_repeat)
+        agents[v] = api.load_agent(model, envs[v], seed=seed, noise=noise, bf16=bf16)
+        obs[v] = {"now": envs[v].reset(seed=seed)}
+    agent = agents[""]
     opts = agent.mpc.optimizers[0].options
     H, A = agent.mpc.shape
     N, iters = int(opts["population"]), int(opts["iterations"])
-    obs = {"now": env.reset(seed=seed)}
 
-    def decide() -> pb.Timing:
+    def decide(v: str) -> pb.Timing:
         cpu = wall = 0.0
+        a, env, o = agents[v], envs[v], obs[v]
         for _ in range(decisions):
-            t = pb.timed(lambda: obs.update(action=agent(obs["now"])))
+            t = pb.timed(lambda: o.update(action=a(o["now"])))
             cpu, wall = cpu + t.cpu, wall + t.wall
-            obs["now"], _, done = env.step(obs["action"])
+            o["now"], _, done = env.step(o["action"])
             if done:
-                agent.reset()
-                obs["now"] = env.reset()
+                a.reset()
+                o["now"] = env.reset()
         return pb.Timing(wall, cpu)
 
     g = torch.Generator().manual_seed(seed)
@@ -75,9 +84,9 @@ def run(model: Path, decisions: int, pairs: int, noise: float, seed: int) -> dic
     assert states is not None
     last = LatentState(states.deter[:, -1], states.stoch[:, -1])
 
-    def imagine() -> None:
+    def imagine(v: str) -> None:
         for _ in range(decisions * iters):
-            imagine_rewards(fused, start, actions, noise_draw, keep_states=True)
+            imagine_rewards(fused, start, actions, noise_draw, keep_states=True, bf16=agents[v].bf16)
 
     def value() -> None:
         with torch.no_grad():
@@ -93,18 +102,22 @@ def run(model: Path, decisions: int, pairs: int, noise: float, seed: int) -> dic
     fma = pb.fma_slice(threads=1)
     if fma is None:
         raise RuntimeError(f"the FMA peak needs the C kernels: {ckernels.why_not()}")
-    parts = {"decision": decide, "imagination": imagine, "value": value if has_value else None, "fma": fma}
-    order = [k for k, fn in parts.items() if fn is not None]
-    decide(), imagine()  # warm: the agent's caches, the kernels, the first episode's start
+    parts: dict[str, Any] = {}
+    for v in variants:
+        parts[v + "decision"] = lambda v=v: decide(v)
+        parts[v + "imagination"] = lambda v=v: imagine(v)
+    if has_value:
+        parts["value"] = value
+    parts["fma"] = fma
+    order = list(parts)
+    for v in variants:  # warm: the agents' caches, the kernels, the first episode's start
+        decide(v), imagine(v)
     rows: list[dict[str, float]] = []
     for k in range(pairs):
         row = {}
         for name in order if k % 2 == 0 else order[::-1]:
             got = parts[name]()
-            t = got if isinstance(got, pb.Timing) else None
-            if t is None:
-                t = pb.timed(parts[name])
-            row[name] = t.cpu
+            row[name] = (got if isinstance(got, pb.Timing) else pb.timed(parts[name])).cpu
         rows.append(row)
 
     def med(fn: Any) -> dict[str, float | int]:
@@ -113,34 +126,41 @@ def run(model: Path, decisions: int, pairs: int, noise: float, seed: int) -> dic
     def of_peak(r: dict[str, float], part: str, part_flops: float) -> float:
         return part_flops * decisions / r[part] / (fma.flops / r["fma"])  # type: ignore[attr-defined]
 
-    fma_gflops = [fma.flops / r["fma"] / 1e9 for r in rows]  # type: ignore[attr-defined]
-    decision_ms = [r["decision"] / decisions * 1e3 for r in rows]
-    return {
+    img_flops = iters * N * H * per_transition
+    out: dict[str, Any] = {
         "model": str(model), "task": spec.task, "action_repeat": spec.action_repeat,
         "budget": {"horizon": H, "population": N, "elites": int(opts["elites"]), "iterations": iters,
-                   "warm_start": agent.mpc.warm_start, "value": has_value, "noise": noise},
+                   "warm_start": agent.mpc.warm_start, "value": has_value, "noise": noise, "bf16": agent.bf16},
         "decisions_per_block": decisions, "pairs": pairs,
         "flops_per_decision": flops, "flops_per_transition": per_transition, "value_flops_per_state": value_flops,
-        "ms_per_decision": statistics.median(decision_ms),
-        "ms_per_decision_spread": pb.spread(decision_ms),
+        "ms_per_decision": statistics.median(r["decision"] / decisions * 1e3 for r in rows),
+        "ms_per_decision_spread": med(lambda r: r["decision"] / decisions * 1e3),
         "imagination_ms_per_decision": statistics.median(r["imagination"] / decisions * 1e3 for r in rows),
         "value_ms_per_decision": statistics.median(r["value"] / decisions * 1e3 for r in rows) if has_value else None,
-        "fma_peak_gflops_median": statistics.median(fma_gflops),
+        "fma_peak_gflops_median": statistics.median(fma.flops / r["fma"] / 1e9 for r in rows),  # type: ignore[attr-defined]
         "decision_gflops_median": statistics.median(flops * decisions / r["decision"] / 1e9 for r in rows),
         "fraction_of_fma_peak": med(lambda r: of_peak(r, "decision", flops))["median"],
         "fraction_of_fma_peak_spread": med(lambda r: of_peak(r, "decision", flops)),
-        "imagination_fraction_of_fma_peak": med(lambda r: of_peak(r, "imagination", iters * N * H * per_transition))[
-            "median"
-        ],
+        "imagination_fraction_of_fma_peak": med(lambda r: of_peak(r, "imagination", img_flops))["median"],
         "share": {
             "imagination": med(lambda r: r["imagination"] / r["decision"]),
             "value": med(lambda r: r["value"] / r["decision"]) if has_value else None,
             "rest": med(lambda r: 1 - (r["imagination"] + r.get("value", 0.0)) / r["decision"]),
         },
-        "kernels": ckernels.build_info(), "cpu": ckernels.cpu_model(), "cpu_simd": ckernels.simd_flags(),
-        "cpu_count": os.cpu_count(), "loadavg": os.getloadavg(), "torch": torch.__version__,
-        "numpy": np.__version__,
     }  # fmt: skip
+    if compare_bf16:  # the same decisions with bfloat16 imagination, each timed next to the float32 ones
+        out["bf16"] = {
+            "ms_per_decision": statistics.median(r["bf16_decision"] / decisions * 1e3 for r in rows),
+            "imagination_ms_per_decision": statistics.median(r["bf16_imagination"] / decisions * 1e3 for r in rows),
+            "decision_time_ratio": med(lambda r: r["bf16_decision"] / r["decision"]),
+            "imagination_time_ratio": med(lambda r: r["bf16_imagination"] / r["imagination"]),
+            "fraction_of_fp32_fma_peak": med(lambda r: of_peak(r, "bf16_decision", flops))["median"],
+            "share_imagination": med(lambda r: r["bf16_imagination"] / r["bf16_decision"]),
+        }
+    out.update({"kernels": ckernels.build_info(), "cpu": ckernels.cpu_model(), "cpu_simd": ckernels.simd_flags(),
+                "cpu_count": os.cpu_count(), "loadavg": os.getloadavg(), "torch": torch.__version__,
+                "numpy": np.__version__})  # fmt: skip
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -156,6 +176,9 @@ def main(argv: list[str] | None = None) -> int:
         help="the loop's exploration noise while planning (default 0.3, the loop's)",
     )
     p.add_argument("--seed", type=_cli.nonnegative_int, default=0)
+    p.add_argument("--compare-bf16", action="store_true",
+                   help="also time the same decisions with bfloat16 imagination (train_agent's --plan-bf16 on), "
+                        "paired with the float32 ones")
     args = p.parse_args(argv)
     if not args.model.is_dir():
         raise _cli.UsageError(f"--model {args.model}: no such folder; give a train-agent OUT or a shipped model folder")
@@ -163,7 +186,9 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    result = run(args.model, args.decisions, args.pairs, args.noise, args.seed)
+    if args.compare_bf16:
+        _cli.check_plan_bf16("--compare-bf16")
+    result = run(args.model, args.decisions, args.pairs, args.noise, args.seed, args.compare_bf16)
     result["command"] = "python benchmarks/decision_bench.py " + " ".join(sys.argv[1:] if argv is None else argv)
     atomic.write_json(args.json, result)
     r, s = result, result["share"]
@@ -174,6 +199,11 @@ def main(argv: list[str] | None = None) -> int:
         f"{s['imagination']['median']:.1%} (alone {r['imagination_fraction_of_fma_peak']:.3f} of the peak), "
         f"value {value:.1%}, rest {s['rest']['median']:.1%}"
     )
+    if "bf16" in r:
+        b = r["bf16"]
+        print(f"  bf16 imagination: {b['ms_per_decision']:.2f} ms per decision, "
+              f"{b['decision_time_ratio']['median']:.3f}x the float32 decision's time "
+              f"(imagination alone {b['imagination_time_ratio']['median']:.3f}x)")  # fmt: skip
     return 0
 
 

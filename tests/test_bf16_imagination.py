@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import csv
+import json
+import os
+from pathlib import Path
+
 import pytest
 import torch
 import torch.nn.functional as F
+from conftest import one_line_error, run_script
 
 from world_model.learned import ckernels
+from world_model.learned.checkpoint import read_checkpoint
 from world_model.learned.fast import FusedRSSM, draw_noise, fused_weights, imagine_rewards
 from world_model.learned.rssm import RSSM, LatentState, RSSMConfig
 
@@ -118,3 +125,45 @@ def test_it_is_refused_without_the_kernels() -> None:
     if not BUILT:
         with pytest.raises(RuntimeError, match="AVX512_BF16"):
             imagine_rewards(f, start, actions, noise, bf16=True)
+
+
+ARGS = ["--task", "cartpole-swingup", "--episode-steps", 160, "--seed-episodes", 2, "--updates-per-episode", 4,
+        "--eval-every", 480, "--preset", "tiny", "--value", "on", "--rerun", "off", "--threads", 1]  # fmt: skip
+
+
+def curve_rows(run: Path) -> list[dict[str, str]]:
+    with open(run / "curve.csv", newline="") as fh:
+        return [{k: v for k, v in row.items() if k != "wall_s"} for row in csv.DictReader(fh)]
+
+
+@needs_bf16
+def test_the_loop_plans_in_bf16_keeps_it_with_the_run_and_run_mpc_plans_as_it_did(tmp_path: Path) -> None:
+    on, off = tmp_path / "on", tmp_path / "off"
+    for out, flag in ((on, "on"), (off, "off")):
+        r = run_script("train_agent", *ARGS, "--env-steps", 640, "--plan-bf16", flag, "--out", out)
+        assert r.returncode == 0, r.stderr[-2000:]
+    assert read_checkpoint(on / "latest.pt")["extra"]["plan_bf16"] is True
+    assert "plan_bf16" not in read_checkpoint(off / "latest.pt")["extra"], "a float32 run's checkpoint is as before"
+    got, base = curve_rows(on), curve_rows(off)
+    assert [r["env_steps"] for r in got] == [r["env_steps"] for r in base]
+    assert got != base, "bfloat16 imagination plans other actions"
+    assert "differs from the run" in one_line_error(
+        run_script("train_agent", *ARGS, "--env-steps", 800, "--plan-bf16", "off", "--out", on, "--resume"), 2)
+    resumed = run_script("train_agent", *ARGS, "--env-steps", 800, "--out", on, "--resume")
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert read_checkpoint(on / "latest.pt")["extra"]["plan_bf16"] is True, "a resumed run keeps its precision"
+    for flags, want in (((), True), (("--plan-bf16", "off"), False)):
+        ev = tmp_path / f"eval-{want}"
+        r = run_script("run_mpc", "--model", on, "--episodes", 1, "--rerun", "off", "--threads", 1, "--out", ev, *flags)
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert json.loads((ev / "results.json").read_text())["settings"]["bf16"] is want
+
+
+def test_plan_bf16_without_the_kernels_is_one_line(tmp_path: Path) -> None:
+    r = run_script("train_agent", *ARGS, "--env-steps", 640, "--plan-bf16", "on", "--out", tmp_path / "x",
+                   env={**os.environ, "LATENT_MPC_KERNELS": "0"})  # fmt: skip
+    assert "--plan-bf16 on runs in the C kernels" in one_line_error(r, 2)
+    assert not (tmp_path / "x").exists(), "nothing is created"
+    sim = run_script("run_mpc", "--task", "cartpole-swingup", "--model", "sim", "--plan-bf16", "on", "--episodes", 1,
+                     "--rerun", "off", "--out", tmp_path / "s")  # fmt: skip
+    assert "applies to a trained model only" in one_line_error(sim, 2)

@@ -20,6 +20,8 @@ def test_the_benchmark_times_real_decisions_and_counts_their_flops(tiny_value_mo
     trained = tiny_value_model
     out = tmp_path / "dec.json"
     cmd = [sys.executable, str(SCRIPT), "--model", str(trained), "--decisions", "3", "--pairs", "2", "--json", str(out)]
+    bf16 = bool(ckernels.load().rssm_has_bf16())
+    cmd += ["--compare-bf16"] if bf16 else []
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=HANG_S)
     assert done.returncode == 0, done.stderr[-2000:]
     d = json.loads(out.read_text())
@@ -30,6 +32,9 @@ def test_the_benchmark_times_real_decisions_and_counts_their_flops(tiny_value_mo
     assert d["value_flops_per_state"] > 0 and d["imagination_ms_per_decision"] < d["ms_per_decision"]
     assert 0 < d["fraction_of_fma_peak"] < d["imagination_fraction_of_fma_peak"] < 1, "its parts are a lower bound"
     assert d["command"].startswith("python benchmarks/decision_bench.py --model")
+    if bf16:
+        assert d["budget"]["bf16"] is False and 0 < d["bf16"]["decision_time_ratio"]["median"] < 10
+        assert d["bf16"]["imagination_time_ratio"]["pairs"] == 2
     bad = subprocess.run([*cmd[:2], "--model", str(tmp_path / "none"), "--json", str(out)], capture_output=True,
                          text=True, cwd=ROOT, timeout=HANG_S)  # fmt: skip
     assert bad.returncode == 2 and "no such folder" in bad.stderr and "Traceback" not in bad.stderr

@@ -18,6 +18,7 @@ optimizer is the loop's. ``planner.make_optimizer`` and ``planner.optimize`` sea
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -53,10 +54,12 @@ def collect(env: Any, data: str | Path, episodes: int, seed: int = 0) -> Episode
 
 
 def load_agent(model: str | Path, env: Any, *, optimizer: str | None = None, horizon: int | None = None,
-               seed: int = 0, noise: float = 0.0, device: str = "cpu", **budget: int) -> LatentAgent:  # fmt: skip
+               seed: int = 0, noise: float = 0.0, device: str = "cpu", bf16: bool | None = None,
+               **budget: int) -> LatentAgent:  # fmt: skip
     """A trained model (a run folder or a shipped weights-only one) as an agent for ``env``: ``agent(obs) ->
     action``, planning every decision through the model as run-mpc would with the same flags
-    (``PlanConfig.of_model``: the loop's own optimizer and budget by default); ``agent.reset()`` between episodes.
+    (``PlanConfig.of_model``: the loop's own optimizer and budget by default; ``bf16``: imagine with the matmuls
+    in bfloat16, None as the model's loop did); ``agent.reset()`` between episodes.
 
     Raises:
         world_model.learned.checkpoint.CheckpointError: no model there, or one for another task.
@@ -66,7 +69,8 @@ def load_agent(model: str | Path, env: Any, *, optimizer: str | None = None, hor
     plan, _ = PlanConfig.of_model(extra, None, optimizer, horizon, **budget)
     opt = make_optimizer(plan.optimizer, shape=(plan.horizon, *env.action_shape), low=env.action_low,
                          high=env.action_high, seed=seed, device=device, **plan.options)  # fmt: skip
-    return LatentAgent(rssm, MPC(opt, warm_start=plan.warm_start, noise_std=noise, seed=seed), seed=seed)
+    return LatentAgent(rssm, MPC(opt, warm_start=plan.warm_start, noise_std=noise, seed=seed), seed=seed,
+                       bf16=plan.bf16 if bf16 is None else bf16)  # fmt: skip
 
 
 def play(env: Any, agent: Any, episodes: int = 1, seed: int = 0) -> list[float]:
@@ -96,13 +100,14 @@ def train_model(data: str | Path, out: str | Path, steps: int, *, preset: str = 
 
 def online_loop(task: str, out: str | Path, env_steps: int, *, preset: str | None = None, seed: int = 0,
                 optimizer: str = "cem", horizon: int | None = None, device: str = "cpu",
-                episode_steps: int | None = None, log: Callable[[str], None] = print,
+                episode_steps: int | None = None, plan_bf16: bool = False, log: Callable[[str], None] = print,
                 **schedule: Any) -> OnlineLoop:  # fmt: skip
     """The online loop on ``task`` in the run folder ``out`` (its episodes in ``out/data``), ready to ``run()`` or
     to step with ``start()`` and ``episode()``. ``preset`` defaults to ``DEFAULT_PRESET`` (``cpu-value``). A folder
     holding a run continues it (its planner and training settings are the run's, and so is the preset unless
     ``preset`` names one). ``schedule``: ``LoopConfig``'s ``seed_episodes``, ``updates_per_episode``,
-    ``eval_every``, ``noise``; ``log`` takes the loop's one-line messages (evaluations)."""
+    ``eval_every``, ``noise``; ``plan_bf16``: imagine with the matmuls in bfloat16 (AVX512_BF16; a continued run
+    keeps its own); ``log`` takes the loop's one-line messages (evaluations)."""
     out = Path(out)
     env = make_env(task, seed=seed, episode_steps=episode_steps)
     out.mkdir(parents=True, exist_ok=True)
@@ -113,7 +118,7 @@ def online_loop(task: str, out: str | Path, env_steps: int, *, preset: str | Non
     preset = loop_preset(preset, None if payload is None else payload["extra"].get("preset"))
     if preset not in PRESETS:
         raise ValueError(f"preset {preset!r}: expected one of {', '.join(PRESETS)}")
-    plan = PlanConfig.from_preset(PRESETS[preset].planner, optimizer, horizon)
+    plan = replace(PlanConfig.from_preset(PRESETS[preset].planner, optimizer, horizon), bf16=plan_bf16)
     if payload is not None:
         run = resume_run(payload, out / "latest.pt", torch.device(device))
         plan = PlanConfig.of_run(payload["extra"], PRESETS[preset].planner, optimizer)

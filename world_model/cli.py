@@ -346,6 +346,18 @@ def check_bf16(config: Any) -> None:
         raise UsageError(f"--bf16 on needs a CPU with AVX512_BF16; this one has {' '.join(simd_flags()) or 'none'}")
 
 
+def check_plan_bf16(flag: str = "--plan-bf16 on") -> None:
+    """Planning in bfloat16 runs in kernels.c's ``rssm_imagine_bf16``, built where the CPU has AVX512_BF16."""
+    from world_model.learned import ckernels
+
+    lib = ckernels.load()
+    if lib is None:
+        raise UsageError(f"{flag} runs in the C kernels, which are not available here: {ckernels.why_not()}")
+    if not lib.rssm_has_bf16():
+        raise UsageError(f"{flag} needs a CPU with AVX512_BF16; this one has "
+                         f"{' '.join(ckernels.simd_flags()) or 'none'}")  # fmt: skip
+
+
 def refuse_changed(flag: str, given: object, saved: object, run: Path) -> None:
     """Resuming the run in ``run``: a ``flag`` given with another value than the run's is a usage error."""
     if given is not None and given != saved:

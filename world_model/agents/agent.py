@@ -42,11 +42,13 @@ class LatentAgent:
         policy_samples: P, the actor's plans among the candidates of a Q model: its mean plan (its mean actions
             along the prior's mean path from the belief) and P − 1 with its sampled actions. None: 24 of every
             512 candidates, TD-MPC2's share (at least 1).
+        bf16: imagine with the matmuls in bfloat16 (``LatentEvaluator``'s ``bf16``; AVX512_BF16 kernels).
     """
 
     def __init__(self, model: RSSM, mpc: MPC, particles: int = 1, seed: int = 0, value: bool = True,
-                 actor: bool = True, policy_samples: int | None = None) -> None:  # fmt: skip
+                 actor: bool = True, policy_samples: int | None = None, bf16: bool = False) -> None:  # fmt: skip
         self.model, self.mpc, self.particles, self.seed, self.value = model, mpc, particles, seed, value
+        self.bf16 = bool(bf16)
         self.actor = bool(actor) and model.actor_head is not None
         every = model.q_ensemble is not None
         if policy_samples is None:
@@ -97,7 +99,7 @@ class LatentAgent:
         self.belief = self.model.filter_step(prev, self._last_action, o)
         self.evaluator = LatentEvaluator(
             self.model, self.belief, self.mpc.shape[0], particles=self.particles,
-            seed=self.seed * 1_000_003 + self._decision, value=self.value,
+            seed=self.seed * 1_000_003 + self._decision, value=self.value, bf16=self.bf16,
         )
         action = self.mpc.act(self.evaluator, callback=callback)
         self._last_action = action.to(device).reshape(1, -1)

@@ -25,7 +25,7 @@ from world_model.presets import PRESET_NAMES
 RESULTS = "results.json"
 #: What only the planner uses: refused with --policy.
 PLANNER_FLAGS = ("--optimizer", "--preset", "--horizon", "--population", "--elites", "--iterations", "--warm-start",
-                 "--opt", "--noise", "--particles", "--value", "--actor")
+                 "--opt", "--noise", "--particles", "--value", "--actor", "--plan-bf16")
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -50,6 +50,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--value", choices=("on", "off"), default=None,
                    help="a model with a value head: add V(s_H) at the horizon's end (on, default) or score by the "
                         "imagined rewards alone (off)")
+    p.add_argument("--plan-bf16", choices=("on", "off"), default=None,
+                   help="a trained model: imagine with the matmuls in bfloat16 (a CPU with AVX512_BF16; default: as "
+                        "the model's loop planned)")
     p.add_argument("--actor", choices=("on", "off"), default=None,
                    help="a model with an actor head: its plan is a candidate of every decision (on, default) or not")
     p.add_argument("--policy", type=Path, default=None, help="run this policy_search.py policy.pt, no planning")
@@ -79,7 +82,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if not (math.isfinite(args.noise) and args.noise >= 0):
         raise UsageError(f"--noise must be a finite number >= 0, got {args.noise}")
     _cli.check_model_flags(args.model, args.task, args.action_repeat)
-    for flag, given in (("--value", args.value), ("--actor", args.actor)):
+    for flag, given in (("--value", args.value), ("--actor", args.actor), ("--plan-bf16", args.plan_bf16)):
         if args.model == "sim" and given is not None:
             raise UsageError(f"{flag} {given} applies to a trained model only; the simulator has no such head")
     if args.model == "sim" and particles_given:
@@ -129,6 +132,12 @@ def build_planner(args: argparse.Namespace, action_shape: tuple[int, ...], low: 
     settings = {"preset": args.preset, "budget": "the model's loop" if from_run else "the preset", "horizon": horizon,
                 "warm_start": warm, "noise": args.noise,
                 "particles": args.particles, "iterations": opt.iterations, **opt.options}
+    if trained is not None:  # a learned model: the imagination's precision, the model's loop's unless given
+        settings["bf16"] = plan.bf16 if args.plan_bf16 is None else args.plan_bf16 == "on"
+        if settings["bf16"]:
+            _cli.check_plan_bf16("--plan-bf16 on" if args.plan_bf16 else
+                                 f"the model in {args.model} plans in bfloat16 (its loop's --plan-bf16 on; "
+                                 "--plan-bf16 off plans it in float32), and")  # fmt: skip
     return mpc, settings
 
 
@@ -223,7 +232,7 @@ def build_agent(args: argparse.Namespace, env: Any, model: Any, mpc: Any,
     # --threads bounds MuJoCo's rollout threads too (default 2 when torch picks its own count).
     agent = (SimulatorAgent(env, mpc, env.action_repeat, nthread=args.threads or 2) if model is None
              else LatentAgent(model, mpc, particles=args.particles, seed=args.seed, value=args.value != "off",
-                               actor=args.actor != "off"))  # fmt: skip
+                               actor=args.actor != "off", bf16=settings.get("bf16", False)))  # fmt: skip
     if args.policy is None and args.policy_prior is None:
         return agent, mpc, settings
     from world_model.agents.policy_eval import apply_policy_flags

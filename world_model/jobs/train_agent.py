@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +47,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--elites", type=positive_int, default=None, help="candidates refit to (K; default the preset's)")
     p.add_argument("--iterations", type=positive_int, default=None,
                    help="optimizer iterations per decision (I; default the preset's)")
+    p.add_argument("--plan-bf16", choices=("on", "off"), default=None,
+                   help="on: imagine with the matmuls in bfloat16 while planning (a CPU with AVX512_BF16; another "
+                        "rounding, kept with the run; default off)")
     p.add_argument("--noise", type=float, default=0.3, help="exploration noise std (default 0.3)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed (default 0)")
     p.add_argument("--threads", type=positive_int, default=None,
@@ -77,7 +81,9 @@ def plan_config(args: argparse.Namespace) -> Any:
         make_optimizer(plan.optimizer, shape=(plan.horizon, 1), **plan.options)
     except (ValueError, TypeError) as e:
         raise UsageError(str(e)) from None
-    return plan
+    if args.plan_bf16 == "on":
+        _cli.check_plan_bf16()
+    return replace(plan, bf16=args.plan_bf16 == "on")
 
 
 def resumed(args: argparse.Namespace, out: Path, spec: Any, plan: Any, device: Any) -> tuple[Any, Any]:
@@ -104,6 +110,9 @@ def resumed(args: argparse.Namespace, out: Path, spec: Any, plan: Any, device: A
     _cli.refuse_changed("--horizon", args.horizon, saved.horizon, out)
     for k in SHARED_OPTIONS:
         _cli.refuse_changed(f"--{k}", getattr(args, k), saved.options.get(k), out)
+    _cli.refuse_changed("--plan-bf16", args.plan_bf16, "on" if saved.bf16 else "off", out)
+    if saved.bf16:
+        _cli.check_plan_bf16(f"the run in {out} (--plan-bf16 on)")
     try:
         run = resume_run(payload, ckpt, device, lambda c: _cli.train_config_from_args(args, c, resumed_from=out))
     except CheckpointError as e:

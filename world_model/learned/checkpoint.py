@@ -134,7 +134,7 @@ def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
 
 #: What a weights-only copy keeps from ``extra`` (the run's identity and the budget it planned with, not its
 #: resume state).
-_EXTRA_KEPT = ("preset", "seed", "optimizer", "horizon", "plan_options")
+_EXTRA_KEPT = ("preset", "seed", "optimizer", "horizon", "plan_options", "plan_bf16")
 
 
 def export_weights(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> Path:

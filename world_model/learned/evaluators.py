@@ -55,6 +55,8 @@ class LatentEvaluator:
             False never (eager torch).
         value: add γ^H times the model's ``terminal_value`` at the last imagined state, when it has one (a value
             head or Q heads); False scores by the imagined rewards alone.
+        bf16: imagine with the C path's matmuls in bfloat16 (``imagine_rewards(bf16=True)``; needs the kernels built
+            for AVX512_BF16, and the fast path).
     """
 
     def __init__(
@@ -70,6 +72,7 @@ class LatentEvaluator:
         chunk: int | None = DEFAULT_CHUNK,
         kernels: bool | None = None,
         value: bool = True,
+        bf16: bool = False,
     ) -> None:
         if horizon < 1 or particles < 1:
             raise ValueError(f"horizon and particles must be >= 1, got {horizon}, {particles}")
@@ -81,7 +84,9 @@ class LatentEvaluator:
         self.model = model
         self.state = state
         self.horizon, self.particles, self.discount, self.sample = int(horizon), int(particles), discount, sample
-        self.fast, self.chunk, self.kernels = fast, chunk, kernels
+        if bf16 and not fast:
+            raise ValueError("bf16 imagination runs on the fast path: it cannot be had with fast=False")
+        self.fast, self.chunk, self.kernels, self.bf16 = fast, chunk, kernels, bool(bf16)
         self.value = bool(value) and model.has_terminal_value
         self.shape: tuple[int, ...] = (self.horizon, model.action_dim)
         self.generator = torch.Generator(device=model.device)
@@ -157,12 +162,15 @@ class LatentEvaluator:
             try:
                 fused = fused_weights(self.model)
             except UnsupportedModel:
+                if self.bf16:
+                    raise
                 self.fast = False
             else:
                 B, H = actions.shape[:2]
                 out = noise_buffer(fused, B, H) if self.sample else None
                 noise = draw_noise(B, H, self.model.stoch_size, self.sample, self.generator, actions.device, out)
-                rewards, states = imagine_rewards(fused, start, actions, noise, self.chunk, keep_states, self.kernels)
+                rewards, states = imagine_rewards(fused, start, actions, noise, self.chunk, keep_states, self.kernels,
+                                                  self.bf16)  # fmt: skip
                 return states, rewards
         states = self.model.imagine(start, actions, sample=self.sample, generator=self.generator)
         return states, self.model.reward(states)

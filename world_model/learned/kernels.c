@@ -424,6 +424,21 @@ static inline int tile_rows(int64_t left, int full) { return left < full ? (int)
  * needs both halves), them + bias, or ELU(them + bias). */
 enum { EPI_STORE, EPI_BIAS, EPI_ELU };
 
+/* A dense micro-tile's epilogue: its mr rows of accumulators (c1 too when nv is 2) to out, as epi says. */
+static inline __attribute__((always_inline)) void tile_store(const v16 *c0, const v16 *c1, int nv, int epi,
+                                                             const float *bias, float *restrict out, int64_t ldo,
+                                                             int mr) {
+    for (int r = 0; r < mr; r++) {
+        if (epi == EPI_STORE) {
+            store16(out + r * ldo, c0[r]);
+            if (nv == 2) store16(out + r * ldo + VL, c1[r]);
+        } else {
+            store16(out + r * ldo, act16(vadd(c0[r], load16(bias)), epi == EPI_ELU));
+            if (nv == 2) store16(out + r * ldo + VL, act16(vadd(c1[r], load16(bias + VL)), epi == EPI_ELU));
+        }
+    }
+}
+
 /* out[r, :16 nv] = epi(a1[r, :K1] @ B[:K1] + a2[r, :K2] @ B[K1:]) for the mr (<= MR) rows of a1, a2
  * (strides ld1, ld2), B being the streams B0, B1 of [K1 + K2][ldb]. Inlined with constant mr, nv and epi,
  * so the accumulators stay in registers through both inputs and the epilogue. */
@@ -450,15 +465,7 @@ static inline __attribute__((always_inline)) void tile_dense_n(const float *rest
         }
         b0 += Ks[part] * ldb, b1 += Ks[part] * ldb;
     }
-    for (int r = 0; r < mr; r++) {
-        if (epi == EPI_STORE) {
-            store16(out + r * ldo, c0[r]);
-            if (nv == 2) store16(out + r * ldo + VL, c1[r]);
-        } else {
-            store16(out + r * ldo, act16(vadd(c0[r], load16(bias)), epi == EPI_ELU));
-            if (nv == 2) store16(out + r * ldo + VL, act16(vadd(c1[r], load16(bias + VL)), epi == EPI_ELU));
-        }
-    }
+    tile_store(c0, c1, nv, epi, bias, out, ldo, mr);
 }
 
 /* A row block's last, shorter tile (MR 12: 8 or 4 rows, MR 6: 4 or 2; blocks are multiples of 4 rows). Kept
@@ -698,6 +705,36 @@ int64_t rssm_workspace(const rssm_weights *w, int64_t R, int64_t H) {
     return R * (2 * pad16(w->D) + 2 * pad16(w->U) + pad16(w->S) + 4 * VL + H * w->A + 2 * head_pad(w));
 }
 
+/* A row block's start: h0, z0 and the actions of its m valid rows (row strides ld_h0, ld_z0; actions [m][H][A])
+ * into hb, zb, ab; the last block's padding rows start from zeros (finite, no denormal garbage). */
+static void block_start(const rssm_weights *w, int64_t H, int64_t R, int64_t m, const float *h0, int64_t ld_h0,
+                        const float *z0, int64_t ld_z0, const float *actions, float *hb, float *zb, float *ab) {
+    const int64_t D = w->D, S = w->S, A = w->A, Dp = pad16(D), Sp = pad16(S);
+    if (m < R) {
+        memset(hb + m * Dp, 0, sizeof(float) * (R - m) * Dp);
+        memset(zb + m * Sp, 0, sizeof(float) * (R - m) * Sp);
+        memset(ab + m * H * A, 0, sizeof(float) * (R - m) * H * A);
+    }
+    for (int64_t r = 0; r < m; r++) {
+        memcpy(hb + r * Dp, h0 + r * ld_h0, sizeof(float) * D);
+        memcpy(zb + r * Sp, z0 + r * ld_z0, sizeof(float) * S);
+        memcpy(ab + r * H * A, actions + r * H * A, sizeof(float) * H * A);
+    }
+}
+
+/* A step's outputs for the block's m valid rows: the reward (y's first column) and, with feat, h_t and z_t. */
+static void step_out(const rssm_weights *w, int64_t m, const float *y, int64_t ld_y, const float *hn,
+                     const float *zb, float *rewards, int64_t ld_r, float *feat, int64_t ld_f) {
+    const int64_t D = w->D, S = w->S;
+    for (int64_t r = 0; r < m; r++) rewards[r * ld_r] = y[r * ld_y];
+    if (feat) {
+        for (int64_t r = 0; r < m; r++) {
+            memcpy(feat + r * ld_f, hn + r * pad16(D), sizeof(float) * D);
+            memcpy(feat + r * ld_f + D, zb + r * pad16(S), sizeof(float) * S);
+        }
+    }
+}
+
 /* Imagine H prior steps from (h0, z0) under ``actions`` [rows][H][A] (contiguous), R rows (a multiple of
  * 4; micro-tiles of 12 and 6 rows, a block's last ones shorter) at a time, and predict their rewards:
  * x_t = ELU([z_{t-1}, a_t] W_x + b_x); h_t = GRU(x_t, h_{t-1}); z_t = mean + (softplus(raw) + min_std) e_t
@@ -719,16 +756,7 @@ void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, con
     memset(work, 0, sizeof(float) * rssm_workspace(w, R, H));
     for (int64_t r0 = 0; r0 < rows; r0 += R) {
         const int64_t m = rows - r0 < R ? rows - r0 : R; /* valid rows; the rest compute on zeros */
-        if (m < R) { /* the last block's padding rows start from zeros (finite, no denormal garbage) */
-            memset(hb[0] + m * Dp, 0, sizeof(float) * (R - m) * Dp);
-            memset(zb + m * Sp, 0, sizeof(float) * (R - m) * Sp);
-            memset(ab + m * H * A, 0, sizeof(float) * (R - m) * H * A);
-        }
-        for (int64_t r = 0; r < m; r++) {
-            memcpy(hb[0] + r * Dp, h0 + (r0 + r) * ld_h0, sizeof(float) * D);
-            memcpy(zb + r * Sp, z0 + (r0 + r) * ld_z0, sizeof(float) * S);
-            memcpy(ab + r * H * A, actions + (r0 + r) * H * A, sizeof(float) * H * A);
-        }
+        block_start(w, H, R, m, h0 + r0 * ld_h0, ld_h0, z0 + r0 * ld_z0, ld_z0, actions + r0 * H * A, hb[0], zb, ab);
         for (int64_t t = 0; t < H; t++) {
             float *hp = hb[t & 1], *hn = hb[(t + 1) & 1];
             PROFILE_START
@@ -773,14 +801,8 @@ void rssm_imagine(const rssm_weights *w, int64_t rows, int64_t H, int64_t R, con
                 y = yb[l & 1], ld_y = Wp, K = w->head_width[l];
                 PROFILE_STAGE(4 + l)
             }
-            for (int64_t r = 0; r < m; r++) rewards[(r0 + r) * ld_r + t] = y[r * Wp];
-            if (feat) {
-                for (int64_t r = 0; r < m; r++) {
-                    float *f = feat + t * st_f + (r0 + r) * ld_f;
-                    memcpy(f, hn + r * Dp, sizeof(float) * D);
-                    memcpy(f + D, zb + r * Sp, sizeof(float) * S);
-                }
-            }
+            step_out(w, m, y, Wp, hn, zb, rewards + r0 * ld_r + t, ld_r, feat ? feat + t * st_f + r0 * ld_f : NULL,
+                     ld_f);
         }
     }
 }
@@ -835,8 +857,8 @@ static inline __attribute__((always_inline)) void tile_dense_bf_n(const uint32_t
                                                                   const uint32_t *restrict b1, int64_t ldb, int nv,
                                                                   int epi, const float *bias, float *restrict out,
                                                                   int64_t ldo, int mr) {
-    __m512 c0[MR], c1[MR];
-    for (int r = 0; r < mr; r++) c0[r] = c1[r] = _mm512_setzero_ps();
+    v16 c0[MR], c1[MR];
+    for (int r = 0; r < mr; r++) c0[r] = c1[r] = vzero();
     const uint32_t *restrict as[2] = {a1, a2};
     const int64_t lds[2] = {ld1, ld2}, Ps[2] = {P1, P2};
     for (int part = 0; part < 2; part++) {
@@ -847,21 +869,13 @@ static inline __attribute__((always_inline)) void tile_dense_bf_n(const uint32_t
 #pragma GCC unroll 12
             for (int r = 0; r < mr; r++) {
                 __m512bh s = (__m512bh)_mm512_set1_epi32((int)a[r * lds[part] + k]);
-                c0[r] = _mm512_dpbf16_ps(c0[r], s, x0);
-                if (nv == 2) c1[r] = _mm512_dpbf16_ps(c1[r], s, x1);
+                c0[r] = (v16)_mm512_dpbf16_ps((__m512)c0[r], s, x0);
+                if (nv == 2) c1[r] = (v16)_mm512_dpbf16_ps((__m512)c1[r], s, x1);
             }
         }
         b0 += Ps[part] * ldb, b1 += Ps[part] * ldb;
     }
-    for (int r = 0; r < mr; r++) {
-        if (epi == EPI_STORE) {
-            _mm512_storeu_ps(out + r * ldo, c0[r]);
-            if (nv == 2) _mm512_storeu_ps(out + r * ldo + VL, c1[r]);
-        } else {
-            store16(out + r * ldo, act16(vadd((v16)c0[r], load16(bias)), epi == EPI_ELU));
-            if (nv == 2) store16(out + r * ldo + VL, act16(vadd((v16)c1[r], load16(bias + VL)), epi == EPI_ELU));
-        }
-    }
+    tile_store(c0, c1, nv, epi, bias, out, ldo, mr);
 }
 
 #define BF_TILE(NV, EPI, MRC) tile_dense_bf_n(a1, ld1, P1, a2, ld2, P2, b0, b1, ldb, NV, EPI, bias, out, ldo, MRC)
@@ -974,16 +988,7 @@ int64_t rssm_imagine_bf16(const rssm_weights *w, const rssm_pairs *q, int64_t ro
     memset(work, 0, sizeof(float) * rssm_workspace_bf16(w, R, H));
     for (int64_t r0 = 0; r0 < rows; r0 += R) {
         const int64_t m = rows - r0 < R ? rows - r0 : R;
-        if (m < R) {
-            memset(hb[0] + m * Dp, 0, sizeof(float) * (R - m) * Dp);
-            memset(zb + m * Sp, 0, sizeof(float) * (R - m) * Sp);
-            memset(ab + m * H * A, 0, sizeof(float) * (R - m) * H * A);
-        }
-        for (int64_t r = 0; r < m; r++) {
-            memcpy(hb[0] + r * Dp, h0 + (r0 + r) * ld_h0, sizeof(float) * D);
-            memcpy(zb + r * Sp, z0 + (r0 + r) * ld_z0, sizeof(float) * S);
-            memcpy(ab + r * H * A, actions + (r0 + r) * H * A, sizeof(float) * H * A);
-        }
+        block_start(w, H, R, m, h0 + r0 * ld_h0, ld_h0, z0 + r0 * ld_z0, ld_z0, actions + r0 * H * A, hb[0], zb, ab);
         to_pairs(hb[0], Dp, D, R, hq[0], lhq);
         to_pairs(zb, Sp, S, R, zq, lzq);
         for (int64_t t = 0; t < H; t++) {
@@ -1032,14 +1037,8 @@ int64_t rssm_imagine_bf16(const rssm_weights *w, const rssm_pairs *q, int64_t ro
                 }
                 y = yb[l & 1], ld_y = Wp, K = w->head_width[l];
             }
-            for (int64_t r = 0; r < m; r++) rewards[(r0 + r) * ld_r + t] = y[r * Wp];
-            if (feat) {
-                for (int64_t r = 0; r < m; r++) {
-                    float *f = feat + t * st_f + (r0 + r) * ld_f;
-                    memcpy(f, hn + r * Dp, sizeof(float) * D);
-                    memcpy(f + D, zb + r * Sp, sizeof(float) * S);
-                }
-            }
+            step_out(w, m, y, Wp, hn, zb, rewards + r0 * ld_r + t, ld_r, feat ? feat + t * st_f + r0 * ld_f : NULL,
+                     ld_f);
         }
     }
     return 0;

@@ -47,6 +47,8 @@ class PlanConfig:
     """The optimizer's budget in the shared vocabulary (population, elites, iterations; what it takes)."""
     warm_start: bool = True
     """Start each decision's search from the previous plan shifted by one step."""
+    bf16: bool = False
+    """Imagine with the matmuls in bfloat16 (kernels.c's ``rssm_imagine_bf16``; a CPU with AVX512_BF16)."""
 
     @classmethod
     def from_preset(cls, preset: Any, optimizer: str = "cem", horizon: int | None = None,
@@ -69,7 +71,8 @@ class PlanConfig:
 
         optimizer = extra.get("optimizer", optimizer)
         return cls(optimizer, int(extra.get("horizon", preset.horizon)),
-                   dict(extra.get("plan_options", options_for(optimizer, preset))), preset.warm_start)  # fmt: skip
+                   dict(extra.get("plan_options", options_for(optimizer, preset))), preset.warm_start,
+                   bool(extra.get("plan_bf16", False)))  # fmt: skip
 
     @classmethod
     def of_model(cls, extra: dict[str, Any], preset: str | None = None, optimizer: str | None = None,
@@ -92,4 +95,5 @@ class PlanConfig:
         if from_run:
             kept = {k: int(v) for k, v in extra.get("plan_options", {}).items() if k in SHARED_OPTIONS}
             budget_of = replace(budget_of, horizon=int(extra.get("horizon", budget_of.horizon)), **kept)
-        return cls.from_preset(budget_of, optimizer, horizon, **budget), from_run
+        plan = cls.from_preset(budget_of, optimizer, horizon, **budget)
+        return replace(plan, bf16=bool(extra.get("plan_bf16", False))), from_run

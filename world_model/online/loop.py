@@ -199,7 +199,7 @@ class OnlineLoop:
             self._update(j)
         self.model.eval()
         index = self.store.num_episodes
-        agent = LatentAgent(self.model, self._planner(index, self.config.noise), seed=index)
+        agent = LatentAgent(self.model, self._planner(index, self.config.noise), seed=index, bf16=self.plan.bf16)
         episode = self._play(agent, index, record=True, phase="train")
         with self._timed("writing"):
             self.store.append(episode)
@@ -252,12 +252,13 @@ class OnlineLoop:
 
     def save(self) -> None:
         """``out/latest.pt``: the model, Adam, the batch generator, and what resuming needs to plan as before."""
-        plan = self.plan
+        plan = self.plan  # plan_bf16 only when on: a float32 run's checkpoint stays as it was (test_loop_unchanged)
         save_checkpoint(self.checkpoint, self.model, self.model_config, self.store.meta.spec, step=self.step,
                         train_config=self.train_config, optimizer=self.adam,
                         rng=capture_rng({"train": self.generator}),
                         extra={"preset": self.preset, "optimizer": plan.optimizer, "horizon": plan.horizon,
-                               "plan_options": plan.options, "seed": self.config.seed, "last": self.last})  # fmt: skip
+                               "plan_options": plan.options, "seed": self.config.seed, "last": self.last,
+                               **({"plan_bf16": True} if plan.bf16 else {})})  # fmt: skip
 
     def _planner(self, index: int, noise: float) -> MPC:
         """Episode ``index``'s controller, seeded by (seed, index) so a resumed run replays it."""
@@ -324,7 +325,7 @@ class OnlineLoop:
             if env_steps // cfg.eval_every > before // cfg.eval_every or env_steps >= cfg.env_steps:
                 self.model.eval()
                 eval_index = EVAL_INDEX + pos
-                agent = LatentAgent(self.model, self._planner(eval_index, 0.0), seed=eval_index)
+                agent = LatentAgent(self.model, self._planner(eval_index, 0.0), seed=eval_index, bf16=self.plan.bf16)
                 row["eval_return"] = round(float(self._play(agent, eval_index, phase="eval")["reward"].sum()), 2)
                 self.rec.log_eval(env_steps, row["eval_return"])
                 self.log(f"env step {env_steps}: eval return {row['eval_return']:.1f}")
