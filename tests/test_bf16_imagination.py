@@ -45,18 +45,23 @@ def reference(f: FusedRSSM, h: torch.Tensor, z: torch.Tensor, actions: torch.Ten
         p = F.elu(bf(h) @ bf(f.w_h[:, 3 * D :]) + f.b_h[3 * D :])
         mean, raw = (bf(p) @ bf(f.w_prior) + f.b_prior).split(S, -1)
         z = mean + (F.softplus(raw) + f.min_std) * noise[t]
-        y = torch.cat([h, z], -1)
-        for i, (w, b) in enumerate(f.reward):
-            last = i == len(f.reward) - 1
-            y = (y @ w if last and i > 0 else bf(y) @ bf(w)) + b  # the 1-wide last layer stays float32
-            y = y if last else F.elu(y)
-        rewards.append(y[:, 0]), hs.append(h), zs.append(z)
+        rewards.append(head(f.reward, h, z)), hs.append(h), zs.append(z)
     return torch.stack(rewards, 1), torch.stack(hs, 1), torch.stack(zs, 1)
+
+
+def head(layers: tuple[tuple[torch.Tensor, torch.Tensor], ...], h: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """A head on [h, z] as the kernel computes it: bfloat16 inputs, the 1-wide last layer in float32."""
+    y = torch.cat([h, z], -1)
+    for i, (w, b) in enumerate(layers):
+        last = i == len(layers) - 1
+        y = (y @ w if last and i > 0 else bf(y) @ bf(w)) + b
+        y = y if last else F.elu(y)
+    return y[:, 0]
 
 
 def setup(action_dim: int, rows: int, horizon: int = 4, config: RSSMConfig | None = None, seed: int = 0):
     torch.manual_seed(seed)
-    model = RSSM.from_config(config or RSSMConfig(), "proprio", (24,), action_dim).eval()
+    model = RSSM.from_config(config or RSSMConfig(value=True), "proprio", (24,), action_dim).eval()
     f = fused_weights(model)
     g = torch.Generator().manual_seed(seed)
     start = LatentState(torch.randn(rows, model.deter_size, generator=g).tanh(),
@@ -91,6 +96,39 @@ def test_the_kernel_computes_the_bf16_rounded_imagination(action_dim: int, rows:
     close_step_by_step(f, start, actions, noise, rewards, states)
     alone, _ = imagine_rewards(f, start, actions, noise, bf16=True)
     assert torch.equal(alone, rewards), "keeping the states does not change the rewards"
+    values = torch.empty(rows)
+    with_values, _ = imagine_rewards(f, start, actions, noise, bf16=True, values=values)
+    assert torch.equal(with_values, rewards), "the value head in the same call does not change the rewards"
+    want = head(f.value, states.deter[:, -1], states.stoch[:, -1])
+    torch.testing.assert_close(values, want, atol=5e-4, rtol=1e-3)
+    assert ((values - want).abs() < 2e-5).float().mean() > 0.95
+
+
+@needs_bf16
+def test_the_evaluator_takes_the_kernels_value_and_scores_as_float32_up_to_rounding() -> None:
+    from world_model.learned.evaluators import LatentEvaluator
+
+    torch.manual_seed(0)
+    model = RSSM.from_config(RSSMConfig(value=True), "proprio", (24,), 2).eval()
+    belief = LatentState(torch.randn(1, model.deter_size).tanh(), torch.randn(1, model.stoch_size))
+    candidates = torch.rand(100, 4, 2) * 2 - 1
+    fp32 = LatentEvaluator(model, belief, 4, seed=3).evaluate(candidates)
+    got = LatentEvaluator(model, belief, 4, seed=3, bf16=True).rollout(candidates, decode=False)
+    no_value = LatentEvaluator(model, belief, 4, seed=3, bf16=True, value=False).evaluate(candidates)
+    assert not torch.equal(got.returns, fp32)
+    assert (got.returns - fp32).abs().max() < 0.02 * fp32.abs().max() + 1e-3
+    # the evaluator's own draw (seed 3): its imagination's last states, and V there in float32
+    noise = draw_noise(100, 4, model.stoch_size, True, torch.Generator().manual_seed(3), candidates.device, None)
+    start = LatentState(*(x.expand(100, -1) for x in belief))
+    rewards, states = imagine_rewards(fused_weights(model), start, candidates, noise, keep_states=True, bf16=True)
+    assert states is not None
+    torch.testing.assert_close(no_value, rewards.sum(-1))
+    v = got.returns - no_value  # the same imagination with and without V: the kernel's V at the last states
+    with torch.no_grad():
+        want = model.terminal_value(LatentState(states.deter[:, -1], states.stoch[:, -1]))
+    assert (v - want).abs().max() < 0.02 * want.abs().max() + 1e-4, "V at each candidate's own last state"
+    with pytest.raises(ValueError, match="fast path"):
+        LatentEvaluator(model, belief, 4, fast=False, bf16=True)
 
 
 @needs_bf16

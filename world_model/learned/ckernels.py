@@ -69,7 +69,9 @@ class RSSMPairs(ctypes.Structure):
     """``rssm_pairs`` of kernels.c: the bfloat16 pair-packed matmul weights of ``rssm_imagine_bf16``
     (``fast.pack_pairs``)."""
 
-    _fields_ = [*((name, _P) for name in ("w_x", "w_gx", "w_gh", "w_p1", "w_p2")), ("w_head", _P * MAX_HEAD)]
+    _fields_ = [*((name, _P) for name in ("w_x", "w_gx", "w_gh", "w_p1", "w_p2")), ("w_head", _P * MAX_HEAD),
+                ("n_value", _I), ("value_width", _I * MAX_HEAD), ("w_value", _P * MAX_HEAD),
+                ("b_value", _P * MAX_HEAD), ("w_value_q", _P * MAX_HEAD)]  # fmt: skip
 
 
 _W = ctypes.POINTER(RSSMWeights)
@@ -77,9 +79,9 @@ _W = ctypes.POINTER(RSSMWeights)
 SIGNATURES = {
     "rssm_workspace": ((_W, _I, _I), _I),
     "rssm_imagine": ((_W, _I, _I, _I, _P, _I, _P, _I, _P, _P, _I, _I, _P, _I, _P, _I, _I, _P), None),
-    "rssm_workspace_bf16": ((_W, _I, _I), _I),
+    "rssm_workspace_bf16": ((_W, ctypes.POINTER(RSSMPairs), _I, _I), _I),
     "rssm_imagine_bf16": ((_W, ctypes.POINTER(RSSMPairs), _I, _I, _I, _P, _I, _P, _I, _P, _P, _I, _I, _P, _I, _P, _I,
-                           _I, _P), _I),
+                           _I, _P, _I, _P), _I),
     "rssm_has_bf16": ((), _I),
     "rssm_build": ((), ctypes.c_char_p),
     "observe_forward": ((ctypes.POINTER(ObserveLoop),), None),

@@ -122,7 +122,10 @@ class LatentEvaluator:
         start = LatentState(*(x.to(dev)[:, None, None].expand(e, n, m, x.shape[-1]).reshape(e * n * m, -1)
                               for x in self.state))  # fmt: skip
         ends = self.model.cont_head is not None
-        states, rewards = self._imagine(start, actions, keep_states=decode or self.value or ends)
+        # with bf16 a plain value head runs inside the kernel's call, at the last state: no states needed for it
+        in_kernel = self.value and self.bf16 and self.model.value_head is not None
+        states, rewards, values = self._imagine(start, actions, keep_states=decode or ends or
+                                                (self.value and not in_kernel), values=in_kernel)  # fmt: skip
         rewards = rewards.reshape(e, n, m, H)
         alive = None
         if ends:  # the reward into s_t counts while s_1..s_{t-1} went on; the value while s_1..s_H all did
@@ -134,9 +137,10 @@ class LatentEvaluator:
         else:  # γ = 1 weighs every step by exactly 1: the same sums without the product's pass
             per_particle = (rewards if self.discount == 1.0 else rewards * self._weights).sum(-1)  # [e, n, m]
         if self.value:
-            assert states is not None
-            last = LatentState(states.deter[:, -1], states.stoch[:, -1])
-            terminal_value = self.model.terminal_value(last).reshape(e, n, m)
+            if values is None:
+                assert states is not None
+                values = self.model.terminal_value(LatentState(states.deter[:, -1], states.stoch[:, -1]))
+            terminal_value = values.reshape(e, n, m)
             if alive is not None:
                 terminal_value = terminal_value * alive[..., -1]
             per_particle = per_particle + self.discount**H * terminal_value
@@ -156,8 +160,10 @@ class LatentEvaluator:
 
         return Rollout(returns=out(returns), rewards=out(rewards.mean(2)), states=out(shown), stderr=out(stderr))
 
-    def _imagine(self, start: LatentState, actions: Tensor, keep_states: bool) -> tuple[LatentState | None, Tensor]:
-        """Imagined states ``[B, H]`` (when kept or on the plain path) and rewards ``[B, H]``."""
+    def _imagine(self, start: LatentState, actions: Tensor, keep_states: bool,
+                 values: bool = False) -> tuple[LatentState | None, Tensor, Tensor | None]:  # fmt: skip
+        """Imagined states ``[B, H]`` (when kept or on the plain path), rewards ``[B, H]`` and, with ``values`` (the
+        bf16 kernel's value head), V at the last states ``[B]``."""
         if self.fast:
             try:
                 fused = fused_weights(self.model)
@@ -169,8 +175,9 @@ class LatentEvaluator:
                 B, H = actions.shape[:2]
                 out = noise_buffer(fused, B, H) if self.sample else None
                 noise = draw_noise(B, H, self.model.stoch_size, self.sample, self.generator, actions.device, out)
+                v = torch.empty(B, dtype=torch.float32, device=actions.device) if values else None
                 rewards, states = imagine_rewards(fused, start, actions, noise, self.chunk, keep_states, self.kernels,
-                                                  self.bf16)  # fmt: skip
-                return states, rewards
+                                                  self.bf16, v)  # fmt: skip
+                return states, rewards, v
         states = self.model.imagine(start, actions, sample=self.sample, generator=self.generator)
-        return states, self.model.reward(states)
+        return states, self.model.reward(states), None

@@ -88,6 +88,8 @@ class FusedRSSM:
     """The reward head's layers ``(W [in, out], b [out])``, ELU between them, input ``[h, z]``."""
     min_std: float
     """The prior's std floor."""
+    value: tuple[tuple[Tensor, Tensor], ...] = ()
+    """The value head's layers as ``reward``'s (empty without a value head): the bf16 kernel's terminal value."""
     scratch: dict = field(default_factory=dict, compare=False, repr=False)
     """Cached scratch tensors by (what, sizes..., thread), see ``_scratch``."""
     packed: dict = field(default_factory=dict, compare=False, repr=False)
@@ -122,6 +124,7 @@ def fuse(model: RSSM) -> FusedRSSM:
     pre = _layers(model.pre_gru, "pre_gru")
     prior = _layers(model.prior_net, "prior_net")
     head = _layers(model.reward_head, "reward_head")
+    value = _layers(model.value_head, "value_head") if model.value_head is not None else []
     if len(pre) != 1 or len(prior) != 2 or not isinstance(model.gru, nn.GRUCell) or model.gru.bias is False:
         raise UnsupportedModel("fast path: expects pre_gru Linear+ELU, prior_net Linear+ELU+Linear, a biased GRUCell")
     S = model.stoch_size
@@ -144,6 +147,7 @@ def fuse(model: RSSM) -> FusedRSSM:
             b_prior=prior[1].bias.detach().clone(),
             reward=tuple((t(lin.weight), lin.bias.detach().clone()) for lin in head),
             min_std=float(model.min_std),
+            value=tuple((t(lin.weight), lin.bias.detach().clone()) for lin in value),
         )
 
 
@@ -454,6 +458,17 @@ def _pairs(blocks: Tensor, *parts: int) -> Tensor:
     return torch.cat(out, 1).contiguous()
 
 
+def _head_pairs(blocks: list[Tensor], D: int, S: int) -> list[Tensor]:
+    """A head's layers (``pack_weights``' layout) as pairs, on [h, z] first; the 1-wide last layer, when not also
+    the first, stays kernels.c's float32 dot product (not packed)."""
+    out = []
+    for i, w in enumerate(blocks):
+        if i > 0 and i == len(blocks) - 1:
+            break
+        out.append(_pairs(w, D, S) if i == 0 else _pairs(w, w.shape[1]))
+    return out
+
+
 @dataclass(frozen=True)
 class PackedPairs:
     """A FusedRSSM's matmul weights packed as bfloat16 pairs for ``rssm_imagine_bf16``, and its struct."""
@@ -474,17 +489,24 @@ def pack_pairs(f: FusedRSSM) -> PackedPairs:
     t = pack_weights(f).tensors
     tensors = {"w_x": _pairs(t["w_x"], S, A), "w_gx": _pairs(t["w_gx"], U), "w_gh": _pairs(t["w_gh"], D),
                "w_p1": _pairs(t["w_p1"], D), "w_p2": _pairs(t["w_p2"], U)}  # fmt: skip
-    head = []
-    for i in range(len(f.reward)):
-        if i > 0 and i == len(f.reward) - 1:  # the 1-wide last layer: kernels.c's float32 dot product
-            break
-        w = t[f"w_head{i}"]
-        head.append(_pairs(w, D, S) if i == 0 else _pairs(w, w.shape[1]))
-    for i, w in enumerate(head):
-        tensors[f"w_head{i}"] = w
+    head = _head_pairs([t[f"w_head{i}"] for i in range(len(f.reward))], D, S)
+    # the value head in pack_weights' layout of the reward head
+    value = [(blocks16(w) if i == 0 or i < len(f.value) - 1 else F.pad(w[:, 0], (0, -w.shape[0] % 16)), _bias16(b))
+             for i, (w, b) in enumerate(f.value)]  # fmt: skip
+    value_q = _head_pairs([w for w, _ in value], D, S)
+    assert len(f.value) <= ckernels.MAX_HEAD, f"at most {ckernels.MAX_HEAD} value layers, got {len(f.value)}"
+    for name, layers in (("w_head", head), ("w_value_q", value_q), ("w_value", [w for w, _ in value]),
+                         ("b_value", [b for _, b in value])):  # fmt: skip
+        for i, x in enumerate(layers):
+            tensors[f"{name}{i}"] = x
     n = ckernels.MAX_HEAD
-    struct = ckernels.RSSMPairs(*(tensors[k].data_ptr() for k in ("w_x", "w_gx", "w_gh", "w_p1", "w_p2")),
-                                (ctypes.c_void_p * n)(*(w.data_ptr() for w in head)))  # fmt: skip
+
+    def ptrs(xs: list[Tensor]) -> ctypes.Array:
+        return (ctypes.c_void_p * n)(*(x.data_ptr() for x in xs))
+
+    struct = ckernels.RSSMPairs(*(tensors[k].data_ptr() for k in ("w_x", "w_gx", "w_gh", "w_p1", "w_p2")), ptrs(head),
+                                len(value), (ctypes.c_int64 * n)(*(w.shape[1] for w, _ in f.value)),
+                                ptrs([w for w, _ in value]), ptrs([b for _, b in value]), ptrs(value_q))  # fmt: skip
     packed = PackedPairs(tensors, struct)
     f.packed["bf16"] = packed
     return packed
@@ -494,10 +516,11 @@ _POOL: dict[int, ThreadPoolExecutor] = {}  # threads -> the pool that runs the C
 
 
 def _imagine_c(lib: ctypes.CDLL, f: FusedRSSM, h0: Tensor, z0: Tensor, actions: Tensor, noise: Tensor | None,
-               rewards: Tensor, feat: Tensor | None, bf16: bool = False) -> None:
+               rewards: Tensor, feat: Tensor | None, bf16: bool = False, values: Tensor | None = None) -> None:
     """All B rows through ``rssm_imagine`` (``bf16``: ``rssm_imagine_bf16``): ``actions [B, H, A]``, ``noise
     [H, B, S]`` -> ``rewards [B, H]`` and, when given, ``feat [B, H, D + S]`` (every argument float32, contiguous
-    where it is read as a block; ``h0``, ``z0`` with unit column stride, rows at any stride).
+    where it is read as a block; ``h0``, ``z0`` with unit column stride, rows at any stride); with ``bf16``, when
+    given, ``values [B]`` (contiguous) gets the value head's V at each row's last state.
 
     Rows are independent, so with ``torch.get_num_threads()`` > 1 the row blocks are split into that many
     ranges, one call each on a thread pool (ctypes releases the GIL): the C path uses the cores torch would."""
@@ -505,7 +528,7 @@ def _imagine_c(lib: ctypes.CDLL, f: FusedRSSM, h0: Tensor, z0: Tensor, actions: 
     w = ctypes.byref(pack_weights(f).struct)
     R = block_rows(B, torch.get_num_threads())
     pairs = ctypes.byref(pack_pairs(f).struct) if bf16 else None
-    work_floats = int(lib.rssm_workspace_bf16(w, R, H) if bf16 else lib.rssm_workspace(w, R, H))
+    work_floats = int(lib.rssm_workspace_bf16(w, pairs, R, H) if bf16 else lib.rssm_workspace(w, R, H))
 
     def run(r0: int, r1: int) -> None:
         n = None if noise is None else noise[:, r0:r1]
@@ -519,7 +542,8 @@ def _imagine_c(lib: ctypes.CDLL, f: FusedRSSM, h0: Tensor, z0: Tensor, actions: 
                 f_ld, work.data_ptr())  # fmt: skip
         if pairs is None:
             lib.rssm_imagine(w, *args)
-        elif lib.rssm_imagine_bf16(w, pairs, *args) != 0:
+        elif lib.rssm_imagine_bf16(w, pairs, *args[:-1], None if values is None else values[r0:].data_ptr(),
+                                   1, args[-1]) != 0:
             raise RuntimeError("rssm_imagine_bf16 is not built here (the compiler does not target AVX512_BF16)")
 
     blocks = -(-B // R)
@@ -563,6 +587,7 @@ def imagine_rewards(
     keep_states: bool = False,
     kernels: bool | None = None,
     bf16: bool = False,
+    values: Tensor | None = None,
 ) -> tuple[Tensor, LatentState | None]:
     """Predicted rewards ``[B, H]`` of imagining ``actions [B, H, A]`` from ``start [B]``.
 
@@ -572,7 +597,8 @@ def imagine_rewards(
     ``kernels``: use the C path (``world_model.learned.ckernels``) on the CPU; None: when it loads, False: never
     (eager torch; True raises if it cannot be loaded). ``chunk`` only matters on the eager path. ``bf16``: the C
     path's matmuls in bfloat16 (``rssm_imagine_bf16``: the results differ by bfloat16's rounding); RuntimeError
-    where the kernels are not built for AVX512_BF16.
+    where the kernels are not built for AVX512_BF16. ``values [B]`` (bf16 only, a model with a value head): filled
+    with V at each row's last imagined state, from the same kernel call.
     """
     D, S, A, _ = fused.sizes
     B, H = actions.shape[:2]
@@ -591,6 +617,12 @@ def imagine_rewards(
         h0, z0 = start.deter.to(device, torch.float32), start.stoch.to(device, torch.float32)
         if noise is not None:
             noise = noise.to(device, torch.float32)
+        if values is not None:
+            if not bf16 or not fused.value:
+                raise ValueError("values come from the bf16 kernel's value head: give bf16=True and a value model")
+            assert values.shape == (B,) and values.dtype == torch.float32 and values.is_contiguous(), (
+                f"values must be a contiguous float32 [{B}], got {list(values.shape)} {values.dtype}"
+            )
         if bf16 and kernels is False:
             raise ValueError("bf16 imagination runs in the C kernels: it cannot be had with kernels=False")
         lib = _kernels(True if bf16 else kernels, fused)
@@ -601,7 +633,7 @@ def imagine_rewards(
             h0, z0 = (x if x.stride(-1) == 1 else x.contiguous() for x in (h0, z0))
             actions = actions.contiguous()
             noise = None if noise is None else noise.contiguous()
-            _imagine_c(lib, fused, h0, z0, actions, noise, rewards, feat_all, bf16)
+            _imagine_c(lib, fused, h0, z0, actions, noise, rewards, feat_all, bf16, values)
         else:
             scratch = buffers(fused, C, H)
             for c0 in range(0, B, C):

@@ -825,6 +825,10 @@ typedef struct {
     const uint32_t *w_p1;             /* [ceil(U/16)][ceil(D/2)][16] */
     const uint32_t *w_p2;             /* [ceil(S/16)][ceil(U/2)][32] */
     const uint32_t *w_head[MAX_HEAD]; /* all but the last (1-wide) layer: [ceil(width/16)][pairs of in][16] */
+    int64_t n_value;                  /* the value head on [h_H, z_H] (0: none), laid out as the reward head: */
+    int64_t value_width[MAX_HEAD];
+    const float *w_value[MAX_HEAD], *b_value[MAX_HEAD]; /* its biases, and its float32 last layer's vector */
+    const uint32_t *w_value_q[MAX_HEAD];                /* its other layers as pairs */
 } rssm_pairs;
 
 static inline int64_t pairs_of(int64_t K) { return (K + 1) / 2; }
@@ -963,29 +967,60 @@ static void gru_phase_bf(const uint32_t *a, int64_t lda, int64_t K, const uint32
     }
 }
 
-/* rssm_imagine's workspace plus the pair copies of every matmul input. */
-int64_t rssm_workspace_bf16(const rssm_weights *w, int64_t R, int64_t H) {
-    const int64_t Wq = pair_ld(head_pad(w));
-    return rssm_workspace(w, R, H) + R * (pair_ld(w->S) + pair_ld(w->A) + pair_ld(w->U) + 2 * pair_ld(w->D) +
-                                          pair_ld(w->U) + Wq);
+/* The widest layer of either head, padded (the heads' scratch rows). */
+static int64_t heads_pad(const rssm_weights *w, const rssm_pairs *q) {
+    int64_t m = head_pad(w);
+    for (int64_t l = 0; l < q->n_value; l++) m = pad16(q->value_width[l]) > m ? pad16(q->value_width[l]) : m;
+    return m;
+}
+
+/* A head (the reward's or the value's: n layers of the given widths, ELU between, the last 1 wide) on [h, z],
+ * given as pairs hq, zq, for R rows; its output column is returned (row stride Wp), in yb[0] or yb[1]. */
+static const float *head_bf(int64_t n, const int64_t *width, const uint32_t *const *wq, const float *const *wf,
+                            const float *const *b, const uint32_t *hq, int64_t lhq, int64_t D, const uint32_t *zq,
+                            int64_t lzq, int64_t S, int64_t R, float *const *yb, uint32_t *yq, int64_t Wp) {
+    const float *y = NULL;
+    int64_t K = D;
+    const int64_t lyq = pair_ld(Wp);
+    for (int64_t l = 0; l < n; l++) {
+        const int last = l == n - 1;
+        if (l == 0) {
+            dense_layer_bf(hq, lhq, D, zq, lzq, S, wq[0], b[0], width[0], R, !last, yb[0], Wp);
+        } else if (last) {  /* the 1-wide last layer: a float32 dot product per row (dense_layer's) */
+            dense_layer(y, Wp, K, NULL, 0, 0, wf[l], b[l], 1, R, 0, yb[l & 1], Wp);
+        } else {
+            to_pairs(y, Wp, K, R, yq, lyq);
+            dense_layer_bf(yq, lyq, K, NULL, 0, 0, wq[l], b[l], width[l], R, 1, yb[l & 1], Wp);
+        }
+        y = yb[l & 1], K = width[l];
+    }
+    return y;
+}
+
+/* rssm_imagine's workspace (its head rows as wide as either head's) plus the pair copies of every matmul input. */
+int64_t rssm_workspace_bf16(const rssm_weights *w, const rssm_pairs *q, int64_t R, int64_t H) {
+    const int64_t Wp = heads_pad(w, q);
+    const int64_t base = rssm_workspace(w, R, H) + 2 * R * (Wp - head_pad(w));
+    return base + R * (pair_ld(w->S) + pair_ld(w->A) + pair_ld(w->U) + 2 * pair_ld(w->D) + pair_ld(w->U) +
+                       pair_ld(Wp));
 }
 
 int64_t rssm_imagine_bf16(const rssm_weights *w, const rssm_pairs *q, int64_t rows, int64_t H, int64_t R,
                           const float *restrict h0, int64_t ld_h0, const float *restrict z0, int64_t ld_z0,
                           const float *restrict actions, const float *restrict noise, int64_t st_n, int64_t ld_n,
                           float *restrict rewards, int64_t ld_r, float *restrict feat, int64_t st_f, int64_t ld_f,
-                          float *restrict work) {
+                          float *restrict values, int64_t ld_v, float *restrict work) {
     const int64_t D = w->D, S = w->S, U = w->U, A = w->A;
-    const int64_t Dp = pad16(D), Up = pad16(U), Sp = pad16(S), Wp = head_pad(w);
-    const int64_t lzq = pair_ld(S), laq = pair_ld(A), lxq = pair_ld(U), lhq = pair_ld(D), lyq = pair_ld(Wp);
+    const int64_t Dp = pad16(D), Up = pad16(U), Sp = pad16(S), Wp = heads_pad(w, q);
+    const int64_t lzq = pair_ld(S), laq = pair_ld(A), lxq = pair_ld(U), lhq = pair_ld(D);
     float *hb[2] = {work, work + R * Dp};
     float *xb = work + 2 * R * Dp, *pb = xb + R * Up, *zb = pb + R * Up;
     float(*gacc)[4 * VL] = (float(*)[4 * VL])(zb + R * Sp);
     float *ab = zb + R * Sp + R * 4 * VL, *yb[2] = {ab + R * H * A, ab + R * H * A + R * Wp};
-    uint32_t *zq = (uint32_t *)(work + rssm_workspace(w, R, H)), *aq = zq + R * lzq, *xq = aq + R * laq;
+    uint32_t *zq = (uint32_t *)(yb[1] + R * Wp), *aq = zq + R * lzq, *xq = aq + R * laq;
     uint32_t *hq[2] = {xq + R * lxq, xq + R * lxq + R * lhq}, *pq = hq[1] + R * lhq, *yq = pq + R * lxq;
     float acc[MR][2 * VL] __attribute__((aligned(64)));
-    memset(work, 0, sizeof(float) * rssm_workspace_bf16(w, R, H));
+    memset(work, 0, sizeof(float) * rssm_workspace_bf16(w, q, R, H));
     for (int64_t r0 = 0; r0 < rows; r0 += R) {
         const int64_t m = rows - r0 < R ? rows - r0 : R;
         block_start(w, H, R, m, h0 + r0 * ld_h0, ld_h0, z0 + r0 * ld_z0, ld_z0, actions + r0 * H * A, hb[0], zb, ab);
@@ -1021,22 +1056,13 @@ int64_t rssm_imagine_bf16(const rssm_weights *w, const rssm_pairs *q, int64_t ro
                 }
             }
             to_pairs(zb, Sp, S, R, zq, lzq); /* the head's input now, the next step's GRU input layer's next */
-            const float *y = hn;
-            int64_t ld_y = Dp, K = D;
-            for (int64_t l = 0; l < w->n_head; l++) {
-                const int last = l == w->n_head - 1;
-                if (last && l > 0) {
-                    dense_layer(y, ld_y, K, NULL, 0, 0, w->w_head[l], w->b_head[l], 1, R, 0, yb[l & 1], Wp);
-                } else if (l == 0) {
-                    dense_layer_bf(hnq, lhq, D, zq, lzq, S, q->w_head[0], w->b_head[0], w->head_width[0], R, !last,
-                                   yb[0], Wp);
-                } else {
-                    to_pairs(y, ld_y, K, R, yq, lyq);
-                    dense_layer_bf(yq, lyq, K, NULL, 0, 0, q->w_head[l], w->b_head[l], w->head_width[l], R, 1,
-                                   yb[l & 1], Wp);
-                }
-                y = yb[l & 1], ld_y = Wp, K = w->head_width[l];
+            if (values && t == H - 1 && q->n_value) { /* V(s_H), the plan's terminal value, on the same pairs */
+                const float *v = head_bf(q->n_value, q->value_width, q->w_value_q, q->w_value, q->b_value, hnq, lhq,
+                                         D, zq, lzq, S, R, yb, yq, Wp);
+                for (int64_t r = 0; r < m; r++) values[(r0 + r) * ld_v] = v[r * Wp];
             }
+            const float *y = head_bf(w->n_head, w->head_width, q->w_head, w->w_head, w->b_head, hnq, lhq, D, zq,
+                                     lzq, S, R, yb, yq, Wp);
             step_out(w, m, y, Wp, hn, zb, rewards + r0 * ld_r + t, ld_r, feat ? feat + t * st_f + r0 * ld_f : NULL,
                      ld_f);
         }
@@ -1045,17 +1071,18 @@ int64_t rssm_imagine_bf16(const rssm_weights *w, const rssm_pairs *q, int64_t ro
 }
 #else
 #define BF16_OK 0
-typedef struct {
-    const void *w[5 + MAX_HEAD];
-} rssm_pairs;
-int64_t rssm_workspace_bf16(const rssm_weights *w, int64_t R, int64_t H) { return rssm_workspace(w, R, H); }
+typedef struct rssm_pairs rssm_pairs; /* only passed through */
+int64_t rssm_workspace_bf16(const rssm_weights *w, const rssm_pairs *q, int64_t R, int64_t H) {
+    (void)q;
+    return rssm_workspace(w, R, H);
+}
 int64_t rssm_imagine_bf16(const rssm_weights *w, const rssm_pairs *q, int64_t rows, int64_t H, int64_t R,
                           const float *h0, int64_t ld_h0, const float *z0, int64_t ld_z0, const float *actions,
                           const float *noise, int64_t st_n, int64_t ld_n, float *rewards, int64_t ld_r, float *feat,
-                          int64_t st_f, int64_t ld_f, float *work) {
+                          int64_t st_f, int64_t ld_f, float *values, int64_t ld_v, float *work) {
     (void)w, (void)q, (void)rows, (void)H, (void)R, (void)h0, (void)ld_h0, (void)z0, (void)ld_z0, (void)actions,
         (void)noise, (void)st_n, (void)ld_n, (void)rewards, (void)ld_r, (void)feat, (void)st_f, (void)ld_f,
-        (void)work;
+        (void)values, (void)ld_v, (void)work;
     return -1;
 }
 #endif
