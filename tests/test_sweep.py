@@ -139,6 +139,7 @@ def test_a_local_ray_that_does_not_start_is_one_line_and_nothing_is_created(
         raise Exception("The current node timed out during startup.")
 
     monkeypatch.setattr(ray, "init", fail)
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)  # as in a fresh process, whatever ran before in this one
     out = tmp_path / "sweep"
     with pytest.raises(RunError, match=r"--workers 2: the local Ray instance did not start \(The current node"):
         job.main(["--job", "run-mpc", "--task", "cartpole-swingup", "--workers", "2", "--out", str(out),
