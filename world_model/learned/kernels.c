@@ -1,7 +1,8 @@
 /* The planner's hot path in C (world_model/fast.py's C path), loaded through ctypes (world_model/ckernels.py).
  *
  * rssm_imagine runs a whole population's imagination, prior rollout and reward head, as matmul
- * micro-kernels over packed weights with the elementwise work fused into their epilogues (see below).
+ * micro-kernels over packed weights with the elementwise work fused into their epilogues (see below);
+ * rssm_imagine_bf16 is the same with its matmuls in bfloat16 where the CPU has AVX512_BF16 (further below).
  * exp and log are Cephes-style polynomials: the scalar versions here are written so the compiler
  * vectorizes them (libm's expf/logf are scalar calls unless -ffast-math); with AVX-512 the epilogues use
  * intrinsic versions. GCC only if-converts the clamps and selects under -ffinite-math-only
