@@ -411,6 +411,14 @@ class PackedWeights:
     """kernels.c's ``rssm_weights``."""
 
 
+def _pack_head(layers: tuple[tuple[Tensor, Tensor], ...]) -> list[tuple[Tensor, Tensor]]:
+    """A head's ``(W [in, out], b)`` layers as kernels.c reads them: ``blocks16`` weights and ``_bias16`` biases,
+    except the last layer (one output), when not also the first, which is a dot product per row there: a plain
+    vector ``[pad16(in)]``."""
+    return [(blocks16(w) if i == 0 or i < len(layers) - 1 else F.pad(w[:, 0], (0, -w.shape[0] % 16)), _bias16(b))
+            for i, (w, b) in enumerate(layers)]  # fmt: skip
+
+
 def pack_weights(f: FusedRSSM) -> PackedWeights:
     """``f`` packed for the C imagination, cached on ``f`` (a FusedRSSM's weights never change)."""
     hit = f.packed.get("c")
@@ -426,9 +434,7 @@ def pack_weights(f: FusedRSSM) -> PackedWeights:
         "w_p1": blocks16(f.w_h[:, 3 * D :]), "b_p1": _bias16(f.b_h[3 * D :]),
         "w_p2": blocks16(f.w_prior, 2), "b_p2": _bias16(f.b_prior, 2),
     }  # fmt: skip
-    # the last layer (one output), when not also the first, is a dot product per row in kernels.c: a plain vector
-    head = [(blocks16(w) if i == 0 or i < len(f.reward) - 1 else F.pad(w[:, 0], (0, -w.shape[0] % 16)), _bias16(b))
-            for i, (w, b) in enumerate(f.reward)]  # fmt: skip
+    head = _pack_head(f.reward)
     n = ckernels.MAX_HEAD
     struct = ckernels.RSSMWeights(
         D, S, U, A, *(t.data_ptr() for t in tensors.values()), len(head),
@@ -490,9 +496,7 @@ def pack_pairs(f: FusedRSSM) -> PackedPairs:
     tensors = {"w_x": _pairs(t["w_x"], S, A), "w_gx": _pairs(t["w_gx"], U), "w_gh": _pairs(t["w_gh"], D),
                "w_p1": _pairs(t["w_p1"], D), "w_p2": _pairs(t["w_p2"], U)}  # fmt: skip
     head = _head_pairs([t[f"w_head{i}"] for i in range(len(f.reward))], D, S)
-    # the value head in pack_weights' layout of the reward head
-    value = [(blocks16(w) if i == 0 or i < len(f.value) - 1 else F.pad(w[:, 0], (0, -w.shape[0] % 16)), _bias16(b))
-             for i, (w, b) in enumerate(f.value)]  # fmt: skip
+    value = _pack_head(f.value)  # laid out as the reward head
     value_q = _head_pairs([w for w, _ in value], D, S)
     assert len(f.value) <= ckernels.MAX_HEAD, f"at most {ckernels.MAX_HEAD} value layers, got {len(f.value)}"
     for name, layers in (("w_head", head), ("w_value_q", value_q), ("w_value", [w for w, _ in value]),
