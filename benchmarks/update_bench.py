@@ -18,8 +18,8 @@ preset's eager update the same way (its FLOPs are the eager update's: the same m
 timed apart (``compile_s``). With ``--fused`` (train_agent's ``--fused on``) the update runs its observe loop with
 the hand-written backward, timed against the eager update the same way (the same matmul FLOPs: its batched weight
 gradients do the same multiply-adds as autograd's per-step ones); ``fused_loop`` says whether the loop ran in C
-(kernels.c's AVX-512 build) or in torch ops. With ``--bf16`` (train_agent's ``--bf16 on``) it is the fused update
-with the world model's matmuls in bfloat16, timed the same way, its FLOPs counted as the eager update's.
+(kernels.c's AVX-512 or AVX2 build) or in torch ops. With ``--bf16`` (train_agent's ``--bf16 on``) it is the fused
+update with the world model's matmuls in bfloat16, timed the same way, its FLOPs counted as the eager update's.
 """
 
 from __future__ import annotations

@@ -437,10 +437,10 @@ def test_the_loaded_build_follows_this_cpus_flags() -> None:
 
 @pytest.mark.skipif(platform.machine() != "x86_64" or ckernels.compiler() is None, reason="x86 -march targets")
 @pytest.mark.parametrize("march, path", [
-    ("sapphirerapids", "avx512 MR=12 MR_GRU=6 DENSE_NV=2 MR_PAIR=12 GRU_UNITS=16 GRU_KC=1048576"),
-    ("icelake-server", "avx512 MR=12 MR_GRU=6 DENSE_NV=2 MR_PAIR=12 GRU_UNITS=16 GRU_KC=1048576"),
-    ("znver3", "avx2 MR=6 MR_GRU=4 DENSE_NV=1 MR_PAIR=2 GRU_UNITS=8 GRU_KC=128"),
-    ("x86-64", "portable-16-byte MR=2 MR_GRU=2 DENSE_NV=2 MR_PAIR=2 GRU_UNITS=16 GRU_KC=1048576"),
+    ("sapphirerapids", "avx512 MR=12 MR_GRU=6 DENSE_NV=2 MR_PAIR=12 GRU_UNITS=16 GRU_KC=1048576 MR_LOOP=8"),
+    ("icelake-server", "avx512 MR=12 MR_GRU=6 DENSE_NV=2 MR_PAIR=12 GRU_UNITS=16 GRU_KC=1048576 MR_LOOP=8"),
+    ("znver3", "avx2 MR=6 MR_GRU=4 DENSE_NV=1 MR_PAIR=2 GRU_UNITS=8 GRU_KC=128 MR_LOOP=6"),
+    ("x86-64", "portable-16-byte MR=2 MR_GRU=2 DENSE_NV=2 MR_PAIR=2 GRU_UNITS=16 GRU_KC=1048576 MR_LOOP=2"),
 ])
 def test_the_build_for_each_cpu_kind_picks_its_path(march: str, path: str, tmp_path) -> None:  # noqa: ANN001
     """Compiled (not run) for other CPUs: the path follows the target's flags, so no CPU gets a path it lacks."""

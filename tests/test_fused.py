@@ -4,14 +4,16 @@ autograd's gradients up to rounding, draws the same noise, learns the same updat
 from __future__ import annotations
 
 import dataclasses
+import platform
 from pathlib import Path
 
 import pytest
 import torch
 from conftest import one_line_error, run_script, train_flag_is_kept
 
-from world_model.learned.fast import fuse, fused_weights
-from world_model.learned.fused import fused_observe, loop_kernels
+from world_model.learned import ckernels
+from world_model.learned.fast import blocks16, fuse, fused_weights
+from world_model.learned.fused import _pack, fused_observe, loop_kernels
 from world_model.learned.rssm import RSSM, LatentState, RSSMConfig
 from world_model.learned.training import TrainConfig, make_adam, train_step
 
@@ -33,9 +35,10 @@ def model() -> RSSM:
     return m
 
 
-#: The fused loop's two implementations: kernels.c's (where its AVX-512 build loads) and torch ops.
+#: The fused loop's two implementations: kernels.c's (where its AVX-512 or AVX2 build loads) and torch ops.
 LOOPS = [pytest.param("c", marks=pytest.mark.skipif(loop_kernels(torch.device("cpu"), torch.float32) is None,
-                                                    reason="no AVX-512 build of kernels.c here")), "torch"]  # fmt: skip
+                                                    reason="no AVX-512 or AVX2 build of kernels.c here")),
+         "torch"]  # fmt: skip
 
 
 def outputs_and_grads(m: RSSM, loop: str | None, noise: torch.Tensor | None, state: LatentState | None,
@@ -79,22 +82,57 @@ def test_values_and_gradients_are_observes(case: str, loop: str) -> None:
     assert any(a.abs().max() > 0 for a in want_grads.values())
 
 
-@pytest.mark.parametrize("loop", LOOPS)
-def test_sizes_that_leave_partial_tiles(loop: str) -> None:
-    """11 rows (a micro-tile of 8 and one of 3), 3·40 gate columns (seven 16-column blocks and 8 more), a hidden
-    width of 33 and 5 stochastic units: every tail of the C loop's tiles, against eager observe."""
+def ragged(rows: int) -> tuple[RSSM, dict[str, torch.Tensor], torch.Tensor, LatentState]:
+    """A model and batch of ``rows`` rows whose sizes leave a tail in every tile: 3·40 gate columns (seven
+    16-column blocks and 8 more), a hidden width of 33, 5 stochastic units."""
     torch.manual_seed(3)
     m = RSSM.from_config(RSSMConfig(deter=40, stoch=5, hidden=33, layers=1, embed=9), "proprio", (5,), 3)
     g = torch.Generator().manual_seed(6)
-    b = {"obs": torch.randn(11, 6, 5, generator=g), "action": torch.rand(11, 6, 3, generator=g) * 2 - 1}
+    b = {"obs": torch.randn(rows, 6, 5, generator=g), "action": torch.rand(rows, 6, 3, generator=g) * 2 - 1}
     noise = m.observe_noise(b["action"], generator=torch.Generator().manual_seed(2))
-    state = LatentState(torch.randn(11, 40, generator=g), torch.randn(11, 5, generator=g))
+    return m, b, noise, LatentState(torch.randn(rows, 40, generator=g), torch.randn(rows, 5, generator=g))
+
+
+@pytest.mark.parametrize("loop", LOOPS)
+@pytest.mark.parametrize("rows", [11, 16, 13])
+def test_sizes_that_leave_partial_tiles(loop: str, rows: int) -> None:
+    """Row counts that split into unequal micro-tiles (16: 8 + 8 with AVX-512, 6 + 5 + 5 with AVX2), with every
+    column tail, against eager observe."""
+    m, b, noise, state = ragged(rows)
     (want, want_grads), (got, got_grads) = (outputs_and_grads(m, f, noise, state, tuple(range(8)), b)
                                             for f in (None, loop))  # fmt: skip
     for i, (a, c) in enumerate(zip(want, got, strict=True)):
         assert torch.allclose(a, c, rtol=1e-5, atol=1e-6), i
     for k, a in want_grads.items():
         assert torch.allclose(a, got_grads[k], rtol=1e-4, atol=1e-5), (k, (a - got_grads[k]).abs().max())
+
+
+@pytest.mark.skipif(loop_kernels(torch.device("cpu"), torch.float32) is None, reason="no C loop here")
+def test_the_c_loop_gives_the_same_bits_whatever_its_tiles_and_vector_width(monkeypatch: pytest.MonkeyPatch,
+                                                                            tmp_path: Path) -> None:  # fmt: skip
+    """Each sum runs in k order, so neither the rows per micro-tile nor the vector width changes a bit: the AVX2
+    build (``-mno-avx512f`` on an AVX-512 CPU) and a 3-row tiling give this build's values and gradients exactly.
+    So a run on an AVX2 CPU computes the update of the evidence runs made with the AVX-512 build."""
+    m, b, noise, state = ragged(16)
+    want, want_grads = outputs_and_grads(m, "c", noise, state, tuple(range(8)), b)
+    for i, flags in enumerate(("-DMR_LOOP=3", "-mno-avx512f" if platform.machine() == "x86_64" else "-DMR_LOOP=1")):
+        monkeypatch.setenv("LATENT_MPC_CFLAGS", flags)
+        monkeypatch.setenv("LATENT_MPC_CACHE", str(tmp_path / str(i)))
+        monkeypatch.setattr(ckernels, "_state", {})
+        assert loop_kernels(torch.device("cpu"), torch.float32) is not None, (flags, ckernels.why_not())
+        got, got_grads = outputs_and_grads(m, "c", noise, state, tuple(range(8)), b)
+        assert all(torch.equal(a, c) for a, c in zip(want, got, strict=True)), flags
+        assert all(torch.equal(a, got_grads[k]) for k, a in want_grads.items()), flags
+
+
+@pytest.mark.skipif(loop_kernels(torch.device("cpu"), torch.float32) is None, reason="no C loop here")
+@pytest.mark.parametrize("shape", [(200, 600), (30, 200), (5, 16), (7, 33), (3, 1)])
+def test_the_loops_packing_is_blocks16s(shape: tuple[int, int]) -> None:
+    """kernels.c's pack16, from a weight, its transpose and a column slice (views the update packs)."""
+    lib = loop_kernels(torch.device("cpu"), torch.float32)
+    w = torch.randn(shape[0], shape[1] + 3)
+    for view in (w[:, 2 : 2 + shape[1]], w.t()[1 : 1 + shape[1]].t(), w[:, : shape[1]].t()):
+        assert torch.equal(_pack(lib, view), blocks16(view)), (shape, view.stride())
 
 
 def test_a_fused_update_learns_what_the_eager_one_does() -> None:

@@ -86,6 +86,7 @@ SIGNATURES = {
     "rssm_build": ((), ctypes.c_char_p),
     "observe_forward": ((ctypes.POINTER(ObserveLoop),), None),
     "observe_backward": ((ctypes.POINTER(ObserveLoop),), None),
+    "pack16": ((_P, _I, _I, _I, _I, _P), None),
     "fma_peak": ((_I, _P), ctypes.c_uint64),
     "fma_peak_flops_per_iter": ((), _I),
 }

@@ -9,9 +9,10 @@ over all steps outside the loop: the prior (through autograd, on the returned de
 embedding's share of the posterior's first layer. The sums run in another order than autograd's, so results differ
 from an eager run by rounding: a flag, kept with the run.
 
-Where kernels.c's AVX-512 build loads, the whole loop, forward and backward, is one C call each
+Where kernels.c's AVX-512 or AVX2 build loads, the whole loop, forward and backward, is one C call each
 (``observe_forward`` / ``observe_backward``): no per-step op dispatch, and the [B]-row matmuls as register tiles
-over packed weights. Elsewhere it runs as torch ops (the same arithmetic, another rounding).
+over packed weights. Each sum runs in k order, so both builds give the same bits. Elsewhere it runs as torch ops
+(the same arithmetic, another rounding).
 """
 
 from __future__ import annotations
@@ -24,7 +25,6 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from world_model.learned import ckernels
-from world_model.learned.fast import blocks16
 from world_model.learned.rssm import RSSM, Gaussian, LatentState, Observed
 from world_model.learned.training import low_precision
 
@@ -42,12 +42,12 @@ def supported(model: RSSM) -> str | None:
 
 
 def loop_kernels(device: torch.device, dtype: torch.dtype) -> ctypes.CDLL | None:
-    """kernels.c's library where the C loop runs: float32 on the CPU, an AVX-512 build (the portable build's
-    tiles were never measured against torch's ops), else None."""
+    """kernels.c's library where the C loop runs: float32 on the CPU, an AVX-512 or AVX2 build (the 16-byte
+    portable build's tiles were never measured against torch's ops), else None."""
     if device.type != "cpu" or dtype != torch.float32:
         return None
     info = ckernels.build_info()
-    return ckernels.load() if info is not None and info["path"] == "avx512" else None
+    return ckernels.load() if info is not None and info["path"] in ("avx512", "avx2") else None
 
 
 def fused_observe(model: RSSM, embed: Tensor, actions: Tensor, noise: Tensor | None, state: LatentState | None = None,
@@ -78,7 +78,8 @@ def fused_observe(model: RSSM, embed: Tensor, actions: Tensor, noise: Tensor | N
         e_part = F.linear(embed.transpose(0, 1), first.weight[:, D:], first.bias).float()
     zeros = torch.zeros(L, B, S, dtype=actions.dtype, device=actions.device)
     lib = None if kernels is False else loop_kernels(actions.device, actions.dtype)
-    assert lib is not None or not kernels, f"fused_observe: no C loop here ({ckernels.why_not() or 'not AVX-512'})"
+    why_not = ckernels.why_not() or "neither AVX-512 nor AVX2"
+    assert lib is not None or not kernels, f"fused_observe: no C loop here ({why_not})"
     deters, stochs, means, stds = _Loop.apply(
         lib, bf16, a_part, e_part, zeros if noise is None else noise, state.deter, state.stoch, model.min_std,
         pre.weight, model.gru.weight_ih, model.gru.bias_ih, model.gru.weight_hh, model.gru.bias_hh, first.weight,
@@ -119,8 +120,8 @@ class _Loop(torch.autograd.Function):
         ctx.lib, ctx.min_std, ctx.bf16 = lib, min_std, bf16
         x, gh, rz, n, hmn, q, o, std = (buf(L, B, k) for k in (H, 3 * D, 2 * D, D, D, H, 2 * S, S))
         if lib is not None:
-            keep = {"f_w1z": blocks16(w1z), "f_wih": blocks16(w_ih_t), "f_whh": blocks16(w_hh_t),
-                    "f_wq1h": blocks16(wq1h), "f_wq2": blocks16(wq2_t), "b_ih": b_ih.contiguous(),
+            keep = {"f_w1z": _pack(lib, w1z), "f_wih": _pack(lib, w_ih_t), "f_whh": _pack(lib, w_hh_t),
+                    "f_wq1h": _pack(lib, wq1h), "f_wq2": _pack(lib, wq2_t), "b_ih": b_ih.contiguous(),
                     "b_hh": b_hh.contiguous(), "bq2": bq2.contiguous(), "a_part": a_part.contiguous(),
                     "e_part": e_part.contiguous(), "noise": noise.contiguous(), "hs": hs, "zs": zs, "x": x, "gh": gh,
                     "rz": rz, "n": n, "hmn": hmn, "q": q, "o": o, "std": std, "scratch": buf(B * 3 * D)}  # fmt: skip
@@ -161,8 +162,9 @@ class _Loop(torch.autograd.Function):
         carry_h, carry_z = noise.new_zeros(B, D), noise.new_zeros(B, S)
         wants_state = ctx.needs_input_grad[4] or ctx.needs_input_grad[5]
         if ctx.lib is not None:
-            keep = {"b_wq2": blocks16(wq2), "b_wq1h": blocks16(wq1h), "b_wih": blocks16(w_ih),
-                    "b_whh": blocks16(w_hh), "b_w1z": blocks16(w1z), "noise": noise.contiguous(), "x": x, "gh": gh,
+            lib = ctx.lib
+            keep = {"b_wq2": _pack(lib, wq2), "b_wq1h": _pack(lib, wq1h), "b_wih": _pack(lib, w_ih),
+                    "b_whh": _pack(lib, w_hh), "b_w1z": _pack(lib, w1z), "noise": noise.contiguous(), "x": x, "gh": gh,
                     "rz": rz, "n": n, "hmn": hmn, "q": q, "o": o, "d_h": d_h.contiguous(), "d_z": d_z.contiguous(),
                     "d_m": d_m.contiguous(), "d_s": d_s.contiguous(), "d_o": d_o, "d_qpre": d_qpre, "d_gi": d_gi,
                     "d_gh": d_gh, "d_xpre": d_xpre, "carry_h": carry_h, "carry_z": carry_z,
@@ -203,6 +205,15 @@ class _Loop(torch.autograd.Function):
         state_grads = (carry_h, carry_z) if wants_state else (None, None)
         return (None, None, d_xpre, d_qpre, None, *state_grads, None, d_w1, grad(d_gi, x), rows(d_gi).sum(0),
                 grad(d_gh, hs[:-1]), rows(d_gh).sum(0), d_wq1, grad(d_o, q), rows(d_o).sum(0))  # fmt: skip
+
+
+def _pack(lib: ctypes.CDLL, w: Tensor) -> Tensor:
+    """``fast.blocks16(w)`` (the same values) by kernels.c's ``pack16``, from ``w`` or a transposed view of it."""
+    assert w.dtype == torch.float32 and w.dim() == 2, f"_pack: a float32 matrix, got {w.dtype} {list(w.shape)}"
+    K, N = w.shape
+    out = w.new_empty(-(-N // 16), K, 1, 16)
+    lib.pack16(w.data_ptr(), K, N, w.stride(0), w.stride(1), out.data_ptr())
+    return out
 
 
 def _struct(tensors: dict[str, Tensor], L: int, B: int, S: int, D: int, H: int, min_std: float,

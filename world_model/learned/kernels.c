@@ -37,6 +37,12 @@ static inline float keep_nan(float x, float y) {
     return from_bits((to_bits(x) & nan) | (to_bits(y) & ~nan));
 }
 
+/* a where take (0 or 1), else b: the same bit blend, for the selects GCC left as branches. */
+static inline float select_(uint32_t take, float a, float b) {
+    uint32_t m = -take;
+    return from_bits((to_bits(a) & m) | (to_bits(b) & ~m));
+}
+
 /* nan_if(nan_in(a) | nan_in(b) | ..., y): y, or NaN where any input is NaN. Each input is tested on its
  * own: a probe sum of them would be NaN for inf - inf, where torch's result is finite. */
 static inline float nan_if(uint32_t any, float y) {
@@ -200,6 +206,26 @@ static inline void store16(float *p, v16 v) {
 #endif
 #ifndef MR_PAIR
 #define MR_PAIR MR /* rows per tile of the prior's output layer, which takes two column blocks at once */
+#endif
+/* The update's observe loop (observe_forward / observe_backward, below): rows per micro-tile, column blocks. */
+#if defined(__AVX512F__)
+#ifndef MR_LOOP
+#define MR_LOOP 8  /* rows per loop micro-tile: 8 x 2 vectors = 16 accumulators */
+#endif
+#define NV_LOOP 2
+#elif defined(__AVX2__)
+#ifndef MR_LOOP
+#define MR_LOOP 6  /* 6 rows x one 16-column block: 12 ymm accumulators, 2 for the weights, a broadcast */
+#endif
+#define NV_LOOP 1
+#else
+#ifndef MR_LOOP
+#define MR_LOOP 2
+#endif
+#define NV_LOOP 1
+#endif
+#if MR_LOOP < 1 || MR_LOOP > 8
+#error "MR_LOOP: 1 to 8 rows"
 #endif
 
 #if defined(__AVX512F__)
@@ -699,7 +725,8 @@ static int64_t head_pad(const rssm_weights *w) {
 #endif
 const char *rssm_build(void) {
     return LM_PATH " MR=" LM_STR(MR) " MR_GRU=" LM_STR(MR_GRU) " DENSE_NV=" LM_STR(DENSE_NV) " MR_PAIR=" LM_STR(MR_PAIR)
-        " GRU_UNITS=" LM_STR(GRU_UNITS) " GRU_KC=" LM_STR(GRU_KC);
+        " GRU_UNITS=" LM_STR(GRU_UNITS) " GRU_KC=" LM_STR(GRU_KC)
+        " MR_LOOP=" LM_STR(MR_LOOP);
 }
 
 int64_t rssm_workspace(const rssm_weights *w, int64_t R, int64_t H) {
@@ -1145,13 +1172,6 @@ uint64_t fma_peak(int64_t iters, float *out) {
  * gradients, the prior, the embedding's and action's shares) stays in torch, batched over all B·L rows.
  * Weights are packed as for rssm_imagine ([ceil(N/16)][K][16], zero padding); every sum runs in k order.
  */
-#if defined(__AVX512F__)
-#define MR_LOOP 8  /* rows per loop micro-tile: 8 x 2 vectors = 16 accumulators */
-#define NV_LOOP 2
-#else
-#define MR_LOOP 2
-#define NV_LOOP 1
-#endif
 
 /* out[r, c0 : c0 + 16 nv] (+)= a[r, :K] @ W for mr rows, W's column blocks w0 (and w1), the columns past N
  * not stored. */
@@ -1192,8 +1212,11 @@ static void loop_matmul(int64_t M, int64_t K, int64_t N, const float *a, int64_t
     for (int64_t j = 0; j < nb; j += NV_LOOP) {
         int two = NV_LOOP > 1 && j + 1 < nb;
         const float *w0 = wp + j * K * VL, *w1 = wp + (j + 1) * K * VL;
-        for (int64_t m = 0; m < M; m += MR_LOOP) {
+        for (int64_t m = 0, mr; m < M; m += mr) {
             int64_t left = M - m;
+            /* Between one and two tiles left: two of half each (16 rows: 6, 5, 5 at 6), since a short last tile
+             * has too few accumulators to cover the FMA latency. */
+            mr = left >= 2 * MR_LOOP || left <= MR_LOOP ? (left < MR_LOOP ? left : MR_LOOP) : (left + 1) / 2;
             const float *am = a + m * lda;
             float *om = out + m * ldo;
 #define LOOP_TILE(mr)                                                                  \
@@ -1201,19 +1224,57 @@ static void loop_matmul(int64_t M, int64_t K, int64_t N, const float *a, int64_t
         if (two) loop_tile(mr, 2, K, am, lda, w0, w1, j * VL, N, om, ldo, accumulate); \
         else loop_tile(mr, 1, K, am, lda, w0, w1, j * VL, N, om, ldo, accumulate);     \
     } while (0)
-            switch (left >= MR_LOOP ? MR_LOOP : left) {
+            switch (mr) { /* a case for every tile height up to MR_LOOP */
 #if MR_LOOP >= 8
             case 8: LOOP_TILE(8); break;
+#endif
+#if MR_LOOP >= 7
             case 7: LOOP_TILE(7); break;
+#endif
+#if MR_LOOP >= 6
             case 6: LOOP_TILE(6); break;
+#endif
+#if MR_LOOP >= 5
             case 5: LOOP_TILE(5); break;
+#endif
+#if MR_LOOP >= 4
             case 4: LOOP_TILE(4); break;
+#endif
+#if MR_LOOP >= 3
             case 3: LOOP_TILE(3); break;
 #endif
+#if MR_LOOP >= 2
             case 2: LOOP_TILE(2); break;
+#endif
             default: LOOP_TILE(1); break;
             }
 #undef LOOP_TILE
+        }
+    }
+}
+
+/* out [ceil(N/16)][K][16] = w [K, N] with strides (sk, sn), zero-padded: fast.blocks16's layout, packed in one
+ * pass from a weight or its transpose (the update packs ten weights per step; torch's pad/stack/permute made
+ * three copies of each). */
+void pack16(const float *w, int64_t K, int64_t N, int64_t sk, int64_t sn, float *out) {
+    for (int64_t j = 0; j < (N + VL - 1) / VL; j++) {
+        float *o = out + j * K * VL;
+        if (sn == 1) { /* rows of w: 16 contiguous floats in, 16 out */
+            int64_t cols = N - j * VL < VL ? N - j * VL : VL;
+            for (int64_t k = 0; k < K; k++) {
+                memcpy(o + k * VL, w + k * sk + j * VL, (size_t)cols * sizeof(float));
+                for (int64_t c = cols; c < VL; c++) o[k * VL + c] = 0.0f;
+            }
+            continue;
+        }
+        for (int64_t c = 0; c < VL; c++) { /* columns of w (rows of its transpose): each read in k order */
+            int64_t col = j * VL + c;
+            if (col >= N) {
+                for (int64_t k = 0; k < K; k++) o[k * VL + c] = 0.0f;
+                continue;
+            }
+            const float *src = w + col * sn;
+            for (int64_t k = 0; k < K; k++) o[k * VL + c] = src[k * sk];
         }
     }
 }
@@ -1237,6 +1298,59 @@ typedef struct {
     float *d_o, *d_qpre, *d_gi, *d_gh, *d_xpre, *carry_h, *carry_z, *scratch;
 } observe_loop;
 
+/* The loop's elementwise steps, one row each, as functions over restrict pointers: inlined into the step
+ * loops, their many row pointers could alias as far as GCC knew, so it left them scalar. The selects are bit
+ * blends (both sides computed, the same values as the branch), which GCC vectorizes. */
+static inline void gru_gates(int64_t D, float *restrict gi, float *restrict gh, const float *restrict b_ih,
+                             const float *restrict b_hh, float *restrict rz, const float *restrict h,
+                             float *restrict n, float *restrict hmn, float *restrict h1) {
+    for (int64_t c = 0; c < 3 * D; c++) gi[c] += b_ih[c], gh[c] += b_hh[c];
+    for (int64_t c = 0; c < 2 * D; c++) rz[c] = sigmoid_(gi[c] + gh[c]);
+    for (int64_t c = 0; c < D; c++) {
+        float nv = tanh_(gi[2 * D + c] + rz[c] * gh[2 * D + c]), d = h[c] - nv;
+        n[c] = nv, hmn[c] = d, h1[c] = nv + rz[D + c] * d;
+    }
+}
+
+static inline void posterior_sample(int64_t S, float *restrict o, const float *restrict bq2, const float *restrict e,
+                                    float min_std, float *restrict sd, float *restrict z1) {
+    for (int64_t c = 0; c < 2 * S; c++) o[c] += bq2[c];
+    for (int64_t c = 0; c < S; c++) {
+        float raw = o[S + c], soft = softplus_(raw), s = select_(raw > 20.0f, raw, soft) + min_std; /* torch's threshold */
+        sd[c] = s, z1[c] = o[c] + s * e[c];
+    }
+}
+
+static inline void posterior_grad(int64_t S, const float *restrict d_z, const float *restrict d_s,
+                                  const float *restrict d_m, const float *restrict cz, const float *restrict e,
+                                  const float *restrict o, float *restrict d_o) {
+    for (int64_t c = 0; c < S; c++) {
+        float zz = d_z[c] + cz[c], gs = d_s[c] + zz * e[c], raw = o[S + c], sg = gs * sigmoid_(raw);
+        d_o[c] = d_m[c] + zz;
+        d_o[S + c] = select_(raw > 20.0f, gs, sg); /* softplus' */
+    }
+}
+
+/* d *= ELU'(x) from ELU's result y: 1 where y > 0, else y + 1. */
+static inline void elu_grad(int64_t n, float *restrict d, const float *restrict y) {
+    for (int64_t i = 0; i < n; i++) {
+        d[i] *= select_(y[i] > 0.0f, 1.0f, y[i] + 1.0f);
+    }
+}
+
+static inline void gru_grad(int64_t D, const float *restrict dh, const float *restrict rz, const float *restrict gh,
+                            const float *restrict n, const float *restrict hmn, float *restrict dgi,
+                            float *restrict dgh, float *restrict ch) {
+    for (int64_t c = 0; c < D; c++) {
+        float dn = dh[c], zg = rz[D + c], rg = rz[c], nv = n[c];
+        float kept = dn * zg, gn = (dn - kept) * (1.0f - nv * nv);
+        float gr = gn * gh[2 * D + c] * (rg * (1.0f - rg)), gz = dn * hmn[c] * (zg * (1.0f - zg));
+        dgi[2 * D + c] = gn, dgi[c] = gr, dgi[D + c] = gz;
+        dgh[c] = gr, dgh[D + c] = gz, dgh[2 * D + c] = gn * rg;
+        ch[c] = kept;
+    }
+}
+
 void observe_forward(const observe_loop *p) {
     const int64_t B = p->B, S = p->S, D = p->D, H = p->H, G = 3 * D;
     float *gi = p->scratch; /* [B, 3D] */
@@ -1250,27 +1364,14 @@ void observe_forward(const observe_loop *p) {
         for (int64_t i = 0; i < B * H; i++) x[i] = elu_(x[i]);
         loop_matmul(B, H, G, x, H, p->f_wih, gi, G, 0);
         loop_matmul(B, D, G, h, D, p->f_whh, gh, G, 0);
-        for (int64_t r = 0; r < B; r++) {
-            float *gir = gi + r * G, *ghr = gh + r * G, *rzr = rz + r * 2 * D;
-            for (int64_t c = 0; c < G; c++) gir[c] += p->b_ih[c], ghr[c] += p->b_hh[c];
-            for (int64_t c = 0; c < 2 * D; c++) rzr[c] = sigmoid_(gir[c] + ghr[c]);
-            for (int64_t c = 0; c < D; c++) {
-                float nv = tanh_(gir[2 * D + c] + rzr[c] * ghr[2 * D + c]), d = h[r * D + c] - nv;
-                n[r * D + c] = nv, hmn[r * D + c] = d, h1[r * D + c] = nv + rzr[D + c] * d;
-            }
-        }
+        for (int64_t r = 0; r < B; r++) gru_gates(D, gi + r * G, gh + r * G, p->b_ih, p->b_hh, rz + r * 2 * D,
+                                                  h + r * D, n + r * D, hmn + r * D, h1 + r * D);
         memcpy(q, p->e_part + t * B * H, (size_t)(B * H) * sizeof(float));
         loop_matmul(B, D, H, h1, D, p->f_wq1h, q, H, 1);
         for (int64_t i = 0; i < B * H; i++) q[i] = elu_(q[i]);
         loop_matmul(B, H, 2 * S, q, H, p->f_wq2, o, 2 * S, 0);
-        for (int64_t r = 0; r < B; r++) {
-            float *orow = o + r * 2 * S;
-            for (int64_t c = 0; c < 2 * S; c++) orow[c] += p->bq2[c];
-            for (int64_t c = 0; c < S; c++) {
-                float raw = orow[S + c], s = (raw > 20.0f ? raw : softplus_(raw)) + p->min_std; /* torch's threshold */
-                sd[r * S + c] = s, z1[r * S + c] = orow[c] + s * e[r * S + c];
-            }
-        }
+        for (int64_t r = 0; r < B; r++)
+            posterior_sample(S, o + r * 2 * S, p->bq2, e + r * S, p->min_std, sd + r * S, z1 + r * S);
     }
 }
 
@@ -1287,32 +1388,17 @@ void observe_backward(const observe_loop *p) {
         float *d_o = p->d_o + t * B * 2 * S, *d_qpre = p->d_qpre + t * B * H, *d_gi = p->d_gi + t * B * G;
         float *d_gh = p->d_gh + t * B * G, *d_xpre = p->d_xpre + t * B * H;
         for (int64_t r = 0; r < B; r++)
-            for (int64_t c = 0; c < S; c++) {
-                int64_t i = r * S + c;
-                float zz = p->d_z[t * B * S + i] + cz[i], gs = p->d_s[t * B * S + i] + zz * e[i];
-                float raw = o[r * 2 * S + S + c];
-                d_o[r * 2 * S + c] = p->d_m[t * B * S + i] + zz;
-                d_o[r * 2 * S + S + c] = raw > 20.0f ? gs : gs * sigmoid_(raw); /* softplus' */
-            }
+            posterior_grad(S, p->d_z + (t * B + r) * S, p->d_s + (t * B + r) * S, p->d_m + (t * B + r) * S,
+                           cz + r * S, e + r * S, o + r * 2 * S, d_o + r * 2 * S);
         loop_matmul(B, 2 * S, H, d_o, 2 * S, p->b_wq2, d_qpre, H, 0);
-        for (int64_t i = 0; i < B * H; i++) d_qpre[i] *= q[i] > 0.0f ? 1.0f : q[i] + 1.0f; /* ELU' from its result */
+        elu_grad(B * H, d_qpre, q);
         for (int64_t i = 0; i < B * D; i++) dh[i] = p->d_h[t * B * D + i] + ch[i];
         loop_matmul(B, H, D, d_qpre, H, p->b_wq1h, dh, D, 1);
-        for (int64_t r = 0; r < B; r++) {
-            const float *rr = rz + r * 2 * D, *ghr = gh + r * G;
-            float *dgi = d_gi + r * G, *dgh = d_gh + r * G, *chr = ch + r * D;
-            for (int64_t c = 0; c < D; c++) {
-                float dn = dh[r * D + c], zg = rr[D + c], rg = rr[c], nv = n[r * D + c];
-                float kept = dn * zg, gn = (dn - kept) * (1.0f - nv * nv);
-                dgi[2 * D + c] = gn;
-                dgi[c] = gn * ghr[2 * D + c] * (rg * (1.0f - rg));
-                dgi[D + c] = dn * hmn[r * D + c] * (zg * (1.0f - zg));
-                dgh[c] = dgi[c], dgh[D + c] = dgi[D + c], dgh[2 * D + c] = gn * rg;
-                chr[c] = kept;
-            }
-        }
+        for (int64_t r = 0; r < B; r++)
+            gru_grad(D, dh + r * D, rz + r * 2 * D, gh + r * G, n + r * D, hmn + r * D, d_gi + r * G, d_gh + r * G,
+                     ch + r * D);
         loop_matmul(B, G, H, d_gi, G, p->b_wih, d_xpre, H, 0);
-        for (int64_t i = 0; i < B * H; i++) d_xpre[i] *= x[i] > 0.0f ? 1.0f : x[i] + 1.0f;
+        elu_grad(B * H, d_xpre, x);
         if (t > 0 || p->wants_state) {
             loop_matmul(B, G, D, d_gh, G, p->b_whh, ch, D, 1); /* ch held kept */
             loop_matmul(B, H, S, d_xpre, H, p->b_w1z, cz, S, 0);
