@@ -31,24 +31,19 @@ static inline uint32_t to_bits(float f) {
 /* 1 where x is NaN: an integer test, which GCC cannot fold away under -ffinite-math-only. */
 static inline uint32_t nan_in(float x) { return (to_bits(x) & 0x7fffffffu) > 0x7f800000u; }
 
-/* y, or x where x is NaN; a bit blend, since GCC does not if-convert a float select on an integer test. */
-static inline float keep_nan(float x, float y) {
-    uint32_t nan = -nan_in(x);
-    return from_bits((to_bits(x) & nan) | (to_bits(y) & ~nan));
-}
-
-/* a where take (0 or 1), else b: the same bit blend, for the selects GCC left as branches. */
+/* a where take (0 or 1), else b: a bit blend, since GCC does not if-convert a float select on an integer test
+ * (and left some on float tests as branches). */
 static inline float select_(uint32_t take, float a, float b) {
     uint32_t m = -take;
     return from_bits((to_bits(a) & m) | (to_bits(b) & ~m));
 }
 
+/* y, or x where x is NaN. */
+static inline float keep_nan(float x, float y) { return select_(nan_in(x), x, y); }
+
 /* nan_if(nan_in(a) | nan_in(b) | ..., y): y, or NaN where any input is NaN. Each input is tested on its
  * own: a probe sum of them would be NaN for inf - inf, where torch's result is finite. */
-static inline float nan_if(uint32_t any, float y) {
-    uint32_t m = -any;
-    return from_bits((0x7fc00000u & m) | (to_bits(y) & ~m));
-}
+static inline float nan_if(uint32_t any, float y) { return select_(any, from_bits(0x7fc00000u), y); }
 
 static inline float exp_(float x) {
     /* e^x = 2^n · e^r, n = round(x / ln 2), |r| <= ln2 / 2; clamped to float's range. */
@@ -1216,7 +1211,8 @@ static void loop_matmul(int64_t M, int64_t K, int64_t N, const float *a, int64_t
             int64_t left = M - m;
             /* Between one and two tiles left: two of half each (16 rows: 6, 5, 5 at 6), since a short last tile
              * has too few accumulators to cover the FMA latency. */
-            mr = left >= 2 * MR_LOOP || left <= MR_LOOP ? (left < MR_LOOP ? left : MR_LOOP) : (left + 1) / 2;
+            mr = left < MR_LOOP ? left : MR_LOOP;
+            if (left > MR_LOOP && left < 2 * MR_LOOP) mr = (left + 1) / 2;
             const float *am = a + m * lda;
             float *om = out + m * ldo;
 #define LOOP_TILE(mr)                                                                  \
