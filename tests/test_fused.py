@@ -112,7 +112,7 @@ def test_the_c_loop_gives_the_same_bits_whatever_its_tiles_and_vector_width(monk
                                                                             tmp_path: Path) -> None:  # fmt: skip
     """Each sum runs in k order, so neither the rows per micro-tile nor the vector width changes a bit: the AVX2
     build (``-mno-avx512f`` on an AVX-512 CPU) and a 3-row tiling give this build's values and gradients exactly.
-    So a run on an AVX2 CPU computes the update of the evidence runs made with the AVX-512 build."""
+    (Torch's own matmuls around the loop may still round differently on another CPU.)"""
     m, b, noise, state = ragged(16)
     want, want_grads = outputs_and_grads(m, "c", noise, state, tuple(range(8)), b)
     for i, flags in enumerate(("-DMR_LOOP=3", "-mno-avx512f" if platform.machine() == "x86_64" else "-DMR_LOOP=1")):
