@@ -2,8 +2,9 @@
 
 Batched ask/tell optimizers (CEM, iCEM, MPPI, random shooting, and the policy-search families of
 Kochenderfer, Wheeler & Wray ch. 10: GA, rank ES, OpenAI ES, CMA-ES, local search, Hooke-Jeeves,
-Nelder-Mead), the ``optimize`` driver with a per-iteration callback, and the receding-horizon MPC
-controller. Candidates are batch first: ``[N, *shape]`` (``[N, H, A]`` action sequences,
+Nelder-Mead), the ``optimize`` driver with a per-iteration callback, the receding-horizon MPC
+controller, ``presets`` (a planning budget in the optimizers' shared vocabulary) and ``policies`` (parametric
+feedback policies for policy-space search). Candidates are batch first: ``[N, *shape]`` (``[N, H, A]`` action sequences,
 ``[N, dim θ]`` policies), ``[E, N, *shape]`` for several environments. This package imports only
 torch and numpy — never ``world_model`` or ``data``.
 """

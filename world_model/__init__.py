@@ -8,6 +8,6 @@ loop as a library object), ``api`` (the Python API: one call per thing a user do
 planner benchmark's pieces), ``jobs`` (every entry point as an importable ``parse_args``/``main``),
 ``dist`` (sweeps, collection and sharded policy search on Ray, imported there only), ``sweep`` (a
 grid's runs and their resume rules, without Ray), ``presets`` (the one preset table), ``policy_files``,
-``cli`` (what the jobs share) and ``recording`` (rerun, imported there only). Imports ``planner`` (the
-protocol it implements) and ``data`` (the jobs' environments and episode store).
+``video`` (episode GIFs), ``cli`` (what the jobs share) and ``recording`` (rerun, imported there only).
+Imports ``planner`` (the protocol it implements) and ``data`` (the jobs' environments and episode store).
 """

@@ -31,13 +31,14 @@ from world_model.bench.tables import fmt, mean_se
 from world_model.presets import DEFAULT_PRESET
 
 SEEDS = (0, 1, 2)
-#: DreamerV3 with proprio inputs at 100k env steps (REFERENCE.md): issue 18's targets. The PlaNet six are
-#: rounded as issue 18 gave them; the six further tasks (issue 36) as REFERENCE.md gives them.
+#: DreamerV3 with proprio inputs at 100k env steps (danijar/dreamerv3 scores/dmc_proprio-dreamerv3.json.gz at e3f0224,
+#: 5 seeds, the x = 100000 bin): issue 18's targets. The PlaNet six are rounded as issue 18 gave them.
 DREAMERV3 = {"cartpole-swingup": 528, "reacher-easy": 693, "cheetah-run": 283, "finger-spin": 766,
              "ball_in_cup-catch": 730, "walker-walk": 475, "walker-stand": 767.3, "walker-run": 243.2,
              "reacher-hard": 768.0, "finger-turn_easy": 394.8, "cartpole-balance_sparse": 559.0,
              "hopper-stand": 58.7}  # fmt: skip
-#: TD-MPC2 with state inputs at 100k env steps (REFERENCE.md; its results/tdmpc2/*.csv, 3 seeds): issue 36's.
+#: TD-MPC2 with state inputs at 100k env steps (nicklashansen/tdmpc2 results/tdmpc2/TASK.csv at e9f5932, 3 seeds):
+#: issue 36's.
 TDMPC2 = {"cartpole-swingup": 839.4, "reacher-easy": 936.9, "cheetah-run": 519.1, "finger-spin": 947.5,
           "ball_in_cup-catch": 981.2, "walker-walk": 961.9, "walker-stand": 981.2, "walker-run": 723.0,
           "reacher-hard": 414.2, "finger-turn_easy": 488.0, "cartpole-balance_sparse": 1000.0,
