@@ -43,12 +43,11 @@ from typing import Any
 import mujoco
 import mujoco.rollout
 import numpy as np
-import torch
 from torch import Tensor
 
 from planner.protocols import Rollout
 from world_model.sim.gym_rewards import GYM_REWARDS, StepBatch, class_name, gym_reward
-from world_model.sim.simulator import captured_batch_dims, state_offset
+from world_model.sim.simulator import candidate_actions, captured_batch_dims, decision_rollout, diverged, state_offset
 
 _FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS
 
@@ -184,9 +183,7 @@ class GymSimulatorEvaluator:
             raise RuntimeError("GymSimulatorEvaluator: used after close()")
         e, n = self.num_envs, lead[-1]
         h, r, s = self.horizon, self.action_repeat, self.frame_skip
-        actions = candidates.detach().to("cpu", torch.float64).numpy().reshape(e * n, h, self.nu)
-        finite = np.isfinite(actions).all(axis=(1, 2))  # [EN]
-        actions = np.clip(np.where(np.isfinite(actions), actions, 0.0), self.low, self.high)
+        actions, finite = candidate_actions(candidates, self.low, self.high)  # [EN, H, A], [EN]
         step_actions = np.repeat(actions, r, axis=1)  # [EN, T = H·r, A]: the action of each env step
         models: Any = self._models[0] if e == 1 else [m for m in self._models for _ in range(n)]
         initial = np.repeat(self._states, n, axis=0)  # [EN, nstate]
@@ -203,8 +200,7 @@ class GymSimulatorEvaluator:
 
         # Divergence: after MuJoCo's bad-state reset, time no longer matches t0 + steps·timestep.
         dt = self._models[0].opt.timestep
-        bad = ~np.isfinite(at_end).all(axis=2) | (np.abs(at_end[:, :, 0] - (initial[:, :1] + ends * dt)) > dt / 2)
-        bad = np.logical_or.accumulate(bad, axis=1) | ~finite[:, None]
+        bad = diverged(at_end, initial[:, :1] + ends * dt, dt, finite)
 
         step_rewards = np.empty((e * n, h * r))
         alive = np.empty((e * n, h * r), dtype=bool)
@@ -214,18 +210,9 @@ class GymSimulatorEvaluator:
         step_rewards[bad & alive] = np.nan
         step_rewards[~alive] = 0.0
         decision = step_rewards.reshape(e * n, h, r).sum(axis=2)  # [EN, H]
-        returns = decision @ (self.discount ** np.arange(h))
-        out = {"device": candidates.device, "dtype": torch.float32}
-        states = None
-        if with_states:
-            nq, nv = self._sizes[:2]
-            dec = at_end[:, r - 1 :: r, self._qpos : self._qvel + nv]  # after each decision
-            states = torch.as_tensor(dec.reshape(*lead, h, nq + nv), **out)
-        return Rollout(
-            returns=torch.as_tensor(returns.reshape(lead), **out),
-            rewards=torch.as_tensor(decision.reshape(*lead, h), **out),
-            states=states,
-        )
+        nv = self._sizes[1]
+        states = at_end[:, r - 1 :: r, self._qpos : self._qvel + nv] if with_states else None  # after each decision
+        return decision_rollout(lead, decision, self.discount, states, candidates.device)
 
     # ------------------------------------------------------------------ rewards
     def _rewards(
@@ -365,9 +352,8 @@ class DeepCopySimulatorEvaluator:
         lead = captured_batch_dims("DeepCopySimulatorEvaluator", candidates, self.shape, self.num_envs, self._batched)
         e, n = self.num_envs, lead[-1]
         h, r = self.horizon, self.action_repeat
-        actions = candidates.detach().to("cpu", torch.float64).numpy().reshape(e * n, h, self.shape[1])
-        finite = np.isfinite(actions).all(axis=(1, 2))
-        actions = np.clip(actions, self.low, self.high).astype(self._dtype)
+        actions, finite = candidate_actions(candidates, self.low, self.high)
+        actions = actions.astype(self._dtype)
         rewards = np.zeros((e * n, h))
         observations: list[list[np.ndarray]] = []
         for row in range(e * n):
@@ -386,17 +372,9 @@ class DeepCopySimulatorEvaluator:
                     rewards[row, step] += float(reward)
                     ended = bool(terminated or truncated)
                 obs_row.append(np.asarray(obs, dtype=np.float64).ravel())
-        returns = rewards @ (self.discount ** np.arange(h))
-        out = {"device": candidates.device, "dtype": torch.float32}
-        states = None
         sizes = {o.shape for row in observations for o in row}
-        if with_states and finite.all() and len(sizes) == 1:
-            states = torch.as_tensor(np.array(observations).reshape(*lead, h, -1), **out)
-        return Rollout(
-            returns=torch.as_tensor(returns.reshape(lead), **out),
-            rewards=torch.as_tensor(rewards.reshape(*lead, h), **out),
-            states=states,
-        )
+        states = np.array(observations) if with_states and finite.all() and len(sizes) == 1 else None
+        return decision_rollout(lead, rewards, self.discount, states, candidates.device)
 
     def close(self) -> None:
         """Drop the snapshots."""

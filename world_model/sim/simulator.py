@@ -64,6 +64,34 @@ def captured_batch_dims(who: str, candidates: Tensor, shape: tuple[int, ...], ca
     return lead
 
 
+def candidate_actions(candidates: Tensor, low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Candidates ``[..., H, A]`` as float64 actions ``[EN, H, A]``, non-finite entries 0 and clipped to the bounds
+    (what the environment would be sent), and ``[EN]`` whether each row was finite (the others score NaN)."""
+    actions = candidates.detach().to("cpu", torch.float64).numpy().reshape(-1, *candidates.shape[-2:])
+    finite = np.isfinite(actions).all(axis=(1, 2))
+    return np.clip(np.where(np.isfinite(actions), actions, 0.0), low, high), finite
+
+
+def diverged(at_end: np.ndarray, expected_time: np.ndarray, dt: float, finite: np.ndarray) -> np.ndarray:
+    """``[EN, T]``: True from the first control step whose state ``at_end [EN, T, nstate]`` is non-finite or whose time
+    is off ``expected_time [EN, T]`` (MuJoCo's bad-state reset restarts the clock), and in every row not ``finite``."""
+    bad = ~np.isfinite(at_end).all(axis=2) | (np.abs(at_end[:, :, 0] - expected_time) > dt / 2)
+    return np.logical_or.accumulate(bad, axis=1) | ~finite[:, None]
+
+
+def decision_rollout(lead: tuple[int, ...], decision: np.ndarray, discount: float, states: np.ndarray | None,
+                     device: torch.device) -> Rollout:  # fmt: skip
+    """Per-decision rewards ``[EN, H]`` (and states ``[EN, H, D]``) as the ``Rollout`` of candidates with leading dims
+    ``lead``: the discounted returns beside them, float32 on ``device``."""
+    h = decision.shape[1]
+    out = {"device": device, "dtype": torch.float32}
+    return Rollout(
+        returns=torch.as_tensor((decision @ (discount ** np.arange(h))).reshape(lead), **out),
+        rewards=torch.as_tensor(decision.reshape(*lead, h), **out),
+        states=None if states is None else torch.as_tensor(states.reshape(*lead, h, -1), **out),
+    )
+
+
 class SimulatorEvaluator:
     """Scores action sequences ``[N, H, A]`` (or ``[E, N, H, A]``) by their true return in MuJoCo.
 
@@ -178,9 +206,7 @@ class SimulatorEvaluator:
         e = lead[0] if len(lead) == 2 else 1
         n = lead[-1]
         h, r, s = self.horizon, self.action_repeat, self.n_sub_steps
-        actions = candidates.detach().to("cpu", torch.float64).numpy().reshape(e * n, h, self.nu)
-        finite = np.isfinite(actions).all(axis=(1, 2))  # [EN]
-        actions = np.clip(np.where(np.isfinite(actions), actions, 0.0), self.low, self.high)
+        actions, finite = candidate_actions(candidates, self.low, self.high)  # [EN, H, A], [EN]
 
         extra = int(self._reward is not None and self._reward.needs_sensors)  # sensors of the last state
         control = np.repeat(actions, r * s, axis=1)  # [EN, H·r·s, A]
@@ -201,9 +227,7 @@ class SimulatorEvaluator:
         # Divergence: after MuJoCo's bad-state reset, time no longer matches t0 + steps·dt.
         t0 = np.repeat(self._states[:, 0], n)[:, None]
         dt = self._models[0].opt.timestep
-        expected = t0 + (ends + 1)[None] * dt
-        bad = ~np.isfinite(at_end).all(axis=2) | (np.abs(at_end[:, :, 0] - expected) > dt / 2)
-        bad = np.logical_or.accumulate(bad, axis=1) | ~finite[:, None]
+        bad = diverged(at_end, t0 + (ends + 1)[None] * dt, dt, finite)
 
         step_rewards = np.empty((e * n, h * r))
         for k in range(e):
@@ -213,18 +237,9 @@ class SimulatorEvaluator:
             )
         step_rewards[bad] = np.nan
         decision = step_rewards.reshape(e * n, h, r).sum(axis=2)  # [EN, H]
-        returns = decision @ (self.discount ** np.arange(h))
-        out = {"device": candidates.device, "dtype": torch.float32}
-        states = None
-        if with_states:
-            nq, nv = self._models[0].nq, self._models[0].nv
-            dec = at_end[:, r - 1 :: r, self._qpos : self._qvel + nv]  # after each decision
-            states = torch.as_tensor(dec.reshape(*lead, h, nq + nv), **out)
-        return Rollout(
-            returns=torch.as_tensor(returns.reshape(lead), **out),
-            rewards=torch.as_tensor(decision.reshape(*lead, h), **out),
-            states=states,
-        )
+        nv = self._models[0].nv
+        states = at_end[:, r - 1 :: r, self._qpos : self._qvel + nv] if with_states else None  # after each decision
+        return decision_rollout(lead, decision, self.discount, states, candidates.device)
 
     # ------------------------------------------------------------------ rewards
     def _rewards(self, env: int, states: np.ndarray, ctrl: np.ndarray, sensordata: np.ndarray | None) -> np.ndarray:
