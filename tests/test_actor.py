@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import one_line_error, run_script
+from toy_batches import toy_batch
 
 from planner import make_optimizer
 from planner.mpc import MPC
@@ -24,9 +25,7 @@ CONFIG = TrainConfig(batch=4, length=10, actor_horizon=5)
 
 
 def batch(seed: int = 0) -> dict[str, torch.Tensor]:
-    g = torch.Generator().manual_seed(seed)
-    obs = torch.randn(4, 10, 5, generator=g)
-    return {"obs": obs, "action": torch.rand(4, 10, 1, generator=g) * 2 - 1, "reward": obs[..., 0].sigmoid()}
+    return toy_batch(seed)
 
 
 def model(actor: bool) -> RSSM:

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 from conftest import one_line_error, run_script
+from toy_batches import toy_batch
 
 from world_model.learned.checkpoint import read_checkpoint
 from world_model.learned.rssm import RSSM, RSSMConfig
@@ -19,9 +20,7 @@ DATA = TrainConfig(batch=4, length=10, actor_horizon=5, actor_value="data", valu
 
 
 def batch(seed: int = 0) -> dict[str, torch.Tensor]:
-    g = torch.Generator().manual_seed(seed)
-    obs = torch.randn(4, 10, 5, generator=g)
-    return {"obs": obs, "action": torch.rand(4, 10, 1, generator=g) * 2 - 1, "reward": obs[..., 0].sigmoid()}
+    return toy_batch(seed)
 
 
 def model(actor: bool) -> RSSM:

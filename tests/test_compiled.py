@@ -7,6 +7,7 @@ import dataclasses
 
 import pytest
 import torch
+from toy_batches import toy_batch
 
 from world_model.learned.rssm import RSSM, RSSMConfig
 from world_model.learned.training import TrainConfig, make_adam, train_step
@@ -16,9 +17,7 @@ CONFIG = TrainConfig(batch=4, length=8, free_nats_mode="mean", value_expectile=0
 
 
 def batch(seed: int) -> dict[str, torch.Tensor]:
-    g = torch.Generator().manual_seed(seed)
-    obs = torch.randn(4, 8, 5, generator=g)
-    return {"obs": obs, "action": torch.rand(4, 8, 2, generator=g) * 2 - 1, "reward": obs[..., 0].sigmoid()}
+    return toy_batch(seed, length=8, action_dim=2)
 
 
 def model() -> RSSM:

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 from conftest import one_line_error, run_script
+from toy_batches import toy_batch
 
 from world_model.learned.checkpoint import load_model
 from world_model.learned.critic import two_hot, two_hot_loss
@@ -21,9 +22,7 @@ CONFIG = TrainConfig(batch=4, length=10, value_tau=0.5)
 
 
 def batch(seed: int = 0) -> dict[str, torch.Tensor]:
-    g = torch.Generator().manual_seed(seed)
-    obs = torch.randn(4, 10, 5, generator=g)
-    return {"obs": obs, "action": torch.rand(4, 10, 1, generator=g) * 2 - 1, "reward": obs[..., 0].sigmoid() * 3}
+    return toy_batch(seed, reward_scale=3)
 
 
 def model(**changes: object) -> RSSM:
