@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import one_line_error, run_script
+from toy_batches import toy_batch
 
 from planner import make_optimizer
 from planner.mpc import MPC
@@ -35,10 +36,9 @@ CONFIG = TrainConfig(batch=4, length=10, q_rollout=3, q_starts=0)
 
 
 def batch(seed: int = 0, reward: float | None = None) -> dict[str, torch.Tensor]:
-    g = torch.Generator().manual_seed(seed)
-    obs = torch.randn(4, 10, 5, generator=g)
-    r = obs[..., 0].sigmoid() if reward is None else torch.full((4, 10), reward)
-    return {"obs": obs, "action": torch.rand(4, 10, 1, generator=g) * 2 - 1, "reward": r}
+    """The toy batch, or with a constant ``reward`` in place of its own (drawn from no generator)."""
+    b = toy_batch(seed)
+    return b if reward is None else {**b, "reward": torch.full((4, 10), reward)}
 
 
 def model(**changes: object) -> RSSM:

@@ -12,7 +12,5 @@ def toy_batch(seed: int = 0, length: int = 10, action_dim: int = 1,
     arguments."""
     g = torch.Generator().manual_seed(seed)
     obs = torch.randn(4, length, 5, generator=g)
-    reward = obs[..., 0].sigmoid()
-    if reward_scale != 1.0:
-        reward = reward * reward_scale
+    reward = obs[..., 0].sigmoid() * reward_scale  # × 1.0 is exact: the same bits as no scale
     return {"obs": obs, "action": torch.rand(4, length, action_dim, generator=g) * 2 - 1, "reward": reward}
